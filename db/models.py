@@ -1,0 +1,54 @@
+"""SQLAlchemy tables: one row per segment, pair and label."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from sqlalchemy import CheckConstraint, DateTime, Float, ForeignKey, Integer, LargeBinary, String, UniqueConstraint
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class SegmentRow(Base):
+    __tablename__ = "segments"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    env: Mapped[str] = mapped_column(String(32))
+    episode: Mapped[int] = mapped_column(Integer)
+    start_step: Mapped[int] = mapped_column(Integer)
+    num_steps: Mapped[int] = mapped_column(Integer)
+    task_return: Mapped[float] = mapped_column(Float)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)  # npz of the Segment's arrays
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class PairRow(Base):
+    __tablename__ = "pairs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    segment_1_id: Mapped[int] = mapped_column(ForeignKey("segments.id"))  # shown on the left
+    segment_2_id: Mapped[int] = mapped_column(ForeignKey("segments.id"))  # shown on the right
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class LabelRow(Base):
+    __tablename__ = "labels"
+    __table_args__ = (
+        UniqueConstraint("pair_id", "annotator", name="one_label_per_annotator"),
+        CheckConstraint("preference IN ('left', 'right', 'equal', 'skip')", name="known_preference"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    pair_id: Mapped[int] = mapped_column(ForeignKey("pairs.id"), index=True)
+    annotator: Mapped[str] = mapped_column(String(128))
+    preference: Mapped[str] = mapped_column(String(8))
+    p_left: Mapped[float | None] = mapped_column(Float, nullable=True)  # P(segment 1 preferred)
+    shown_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    answered_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

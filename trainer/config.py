@@ -1,0 +1,130 @@
+"""Run configuration. The CLI is generated from these dataclasses (tyro), CleanRL style."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from trainer.sac import SACConfig
+from trainer.tasks import TASKS
+from trainer.teacher import TeacherConfig
+
+ALGOS = ("dipper", "dipper-reparam", "dipper-no-v", "hier")
+TEACHERS = ("scripted", "none")
+
+
+class ConfigError(ValueError):
+    """A bad flag or run folder; the message says what is wrong and how to fix it."""
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    env: str = "maze"
+    """task: maze"""
+    algo: str = "dipper"
+    """higher-level learner: dipper (eq. 15), dipper-reparam (eq. 15 + a reparameterised V_L^k
+    term), dipper-no-v (λ = 0) or hier (SAC on the environment reward)"""
+    teacher: str = "scripted"
+    """who labels pairs: scripted (in-process, B-Pref models) or none (labels come from the store)"""
+    steps: int = 50_000
+    """total environment steps to train for (a rerun on the same folder continues to this many)"""
+    seed: int = 0
+    """seed of the environment, the networks and the teacher"""
+    run_dir: str = ""
+    """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
+
+    segment_length: int = 5
+    """higher-level steps per preference segment"""
+    label_budget: int = 1000
+    """most labels the scripted teacher gives over the run"""
+    feedback_every: int = 5
+    """episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
+    pairs_per_feedback: int = 10
+    """pairs formed (and labelled by a scripted teacher) each feedback round"""
+    alpha: float = 0.1
+    """KL weight α of eq. 5 and 15"""
+    lam: float = 0.05
+    """primitive-regularisation weight λ of eq. 8 and 15 (dipper-no-v sets it to 0)"""
+    higher_hidden: int = 512
+    """width of the higher-level policy's hidden layers (A.2.1: 512)"""
+    higher_layers: int = 3
+    """hidden layers of the higher-level policy (A.2.1: 3)"""
+    higher_lr: float = 1e-3
+    """learning rate of the higher level (A.2.1 pi_lr)"""
+    higher_batch_size: int = 64
+    """labelled pairs per DPO step"""
+    higher_updates: int = 10
+    """higher-level gradient steps per episode"""
+    n_batches: int = 10
+    """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle)"""
+    lower: SACConfig = dataclasses.field(default_factory=SACConfig)
+    """the lower-level primitive (A.2.1 defaults)"""
+    teacher_model: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
+    """the scripted teacher's B-Pref model"""
+    eval_every: int = 50
+    """episodes between evaluations on held-out maze seeds (0: never during training)"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    log_every: int = 10
+    """episodes between rows of metrics.csv"""
+    checkpoint_every: int = 50
+    """episodes between checkpoints (one is always written at the end)"""
+    torch_threads: int = 0
+    """torch intra-op threads (0: torch's default)"""
+
+    def resolved_run_dir(self) -> Path:
+        return Path(self.run_dir or f"runs/{self.env}__{self.algo}__{self.seed}")
+
+    def validate(self) -> None:
+        """Raise ``ConfigError`` with a fix for the first bad value."""
+        if self.env not in TASKS:
+            raise ConfigError(f"unknown env {self.env!r}; use --env with one of: {', '.join(TASKS)}")
+        if self.algo not in ALGOS:
+            raise ConfigError(f"unknown algo {self.algo!r}; use --algo with one of: {', '.join(ALGOS)}")
+        if self.teacher not in TEACHERS:
+            raise ConfigError(f"unknown teacher {self.teacher!r}; use --teacher with one of: {', '.join(TEACHERS)}")
+        for name in ("steps", "label_budget", "eval_every", "torch_threads"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
+        for name in ("segment_length", "feedback_every", "pairs_per_feedback", "higher_batch_size",
+                     "log_every", "checkpoint_every", "eval_episodes", "higher_hidden", "higher_layers"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
+        task = TASKS[self.env]
+        if self.segment_length > task.horizon // task.subgoal_period:
+            raise ConfigError(
+                f"--segment-length {self.segment_length} exceeds the {task.horizon // task.subgoal_period} "
+                f"higher-level steps of a {self.env} episode; pick a smaller one"
+            )
+        if self.alpha <= 0:
+            raise ConfigError(f"--alpha must be > 0; got {self.alpha}")
+        try:
+            self.teacher_model.validate()
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        data = dict(data)
+        lower = SACConfig(**data.pop("lower"))
+        teacher_model = TeacherConfig(**data.pop("teacher_model"))
+        return cls(lower=lower, teacher_model=teacher_model, **data)
+
+    # fields a rerun may change without starting a different experiment
+    RESUMABLE = ("steps", "run_dir", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "torch_threads")
+
+    def check_same_experiment(self, saved: dict) -> None:
+        """A run folder belongs to one experiment; refuse to mix configs in it."""
+        mine = {k: v for k, v in json.loads(json.dumps(self.to_dict())).items() if k not in self.RESUMABLE}
+        theirs = {k: v for k, v in saved.items() if k not in self.RESUMABLE}
+        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        if diff:
+            shown = ", ".join(f"{k}={theirs.get(k)!r} (now {mine.get(k)!r})" for k in diff[:3])
+            raise ConfigError(
+                f"run folder {self.resolved_run_dir()} was made by another config ({shown}); "
+                "rerun with the same flags to resume, or pick a new --run-dir"
+            )

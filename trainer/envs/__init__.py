@@ -1,0 +1,1 @@
+"""Environments of the DIPPER tasks, registered with gymnasium on import."""

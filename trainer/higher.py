@@ -1,0 +1,60 @@
+"""The higher-level policy π_U(g | s, g*): a tanh-squashed Gaussian over the subgoal box."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
+    modules: list[nn.Module] = []
+    for _ in range(layers):
+        modules += [nn.Linear(in_dim, hidden), nn.ReLU()]
+        in_dim = hidden
+    modules.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*modules)
+
+
+class SubgoalPolicy(nn.Module):
+    """π_U(g | s, g*) with g = low + (tanh(u) + 1)/2 · (high − low), u ~ N(μ(s, g*), σ(s, g*)).
+
+    Inputs are normalised by the caller (the trainer owns the normaliser, shared with checkpoints).
+    """
+
+    def __init__(self, input_dim: int, subgoal_low: np.ndarray, subgoal_high: np.ndarray, hidden: int, layers: int):
+        super().__init__()
+        low = torch.as_tensor(subgoal_low, dtype=torch.float32)
+        high = torch.as_tensor(subgoal_high, dtype=torch.float32)
+        self.register_buffer("low", low)
+        self.register_buffer("half_range", (high - low) / 2)
+        self.subgoal_dim = int(low.shape[0])
+        self.net = mlp(input_dim, 2 * self.subgoal_dim, hidden, layers)
+
+    def _gaussian(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(inputs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _squash(self, u: torch.Tensor) -> torch.Tensor:
+        return self.low + (torch.tanh(u) + 1) * self.half_range
+
+    def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor) -> torch.Tensor:
+        """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1]."""
+        mean, log_std = self._gaussian(inputs)
+        y = ((subgoal - self.low) / self.half_range - 1).clamp(-1 + 1e-5, 1 - 1e-5)
+        u = torch.atanh(y)
+        gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
+        log_det = 2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)
+        return (gaussian - log_det).sum(dim=-1)
+
+    def sample(self, inputs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy."""
+        mean, log_std = self._gaussian(inputs)
+        u = mean if deterministic else mean + log_std.exp() * torch.randn_like(mean)
+        return self._squash(u)

@@ -1,0 +1,484 @@
+"""DIPPER, Algorithm 1 of the paper, as one readable loop.
+
+Each episode: the higher level proposes a subgoal every k steps, the SAC primitive chases it (§4);
+the rollout goes into the lower level's hindsight buffer and is cut into preference segments.
+Every few episodes pairs of segments go to the store; a scripted teacher (or people, through the
+web app) labels them; new labels are read back from the store and feed the DPO update of the
+higher level (eq. 15), while the primitive keeps training by SAC whether labels come or not.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from db import Segment, Store
+from trainer.config import ConfigError, TrainConfig
+from trainer.higher import SubgoalPolicy
+from trainer.losses import dipper_loss, feasibility_loss
+from trainer.sac import GoalSAC, HERBuffer, Normalizer
+from trainer.tasks import TASKS
+from trainer.teacher import ScriptedTeacher
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.json"
+METRICS = "metrics.csv"
+EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
+TEACHER_NAME = "scripted-teacher"
+
+
+@dataclasses.dataclass
+class Episode:
+    """One rollout of the hierarchy: T low-level steps, T // k higher-level steps."""
+
+    context: np.ndarray  # (C,) the maze cells
+    desired_goal: np.ndarray  # (G,)
+    state: np.ndarray  # (T + 1, S) per-step part of the observation
+    achieved: np.ndarray  # (T + 1, G)
+    action: np.ndarray  # (T, A)
+    replay_states: np.ndarray  # (T + 1, Q) physics states, to replay clips
+    subgoals: np.ndarray  # (H, G) g_t in the subgoal box
+    higher_actions: np.ndarray  # (H, G) the same subgoals in [-1, 1] (HIER's SAC action)
+    success: bool
+
+    def subgoal_distance(self, k: int) -> float:
+        """Fig. 3/4 metric: mean ‖g_t − achieved goal k steps later‖."""
+        reached = self.achieved[k::k][: len(self.subgoals)]
+        return float(np.linalg.norm(self.subgoals - reached, axis=-1).mean())
+
+
+class PreferenceDataset:
+    """Labelled pairs ready for eq. 15: segment arrays stacked, y = P(segment 1 preferred)."""
+
+    def __init__(self) -> None:
+        self.obs: list[np.ndarray] = []  # (2, L, S + C)
+        self.goal: list[np.ndarray] = []  # (2, G)
+        self.subgoals: list[np.ndarray] = []  # (2, L, G)
+        self.preference: list[float] = []
+
+    def __len__(self) -> int:
+        return len(self.preference)
+
+    def add(self, first: Segment, second: Segment, preference: float) -> None:
+        pair = (first, second)
+        self.obs.append(np.stack([segment_observations(s) for s in pair]))
+        self.goal.append(np.stack([s.desired_goal for s in pair]))
+        self.subgoals.append(np.stack([s.subgoals for s in pair]))
+        self.preference.append(preference)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        idx = rng.integers(0, len(self), size=batch_size)
+        take = lambda items: np.stack([items[i] for i in idx]).astype(np.float32)  # noqa: E731
+        return take(self.obs), take(self.goal), take(self.subgoals), np.asarray(self.preference, np.float32)[idx]
+
+
+def segment_observations(segment: Segment) -> np.ndarray:
+    """The higher level's observation s_t at each step of a segment: [state_t, context]."""
+    context = np.broadcast_to(segment.context, (segment.num_steps, segment.context.shape[0]))
+    return np.concatenate([segment.higher_obs, context], axis=1)
+
+
+class Trainer:
+    """Owns the environment, both levels, the buffers and the store of one run."""
+
+    def __init__(self, config: TrainConfig, store: Store) -> None:
+        self.config = config
+        self.task = TASKS[config.env]
+        self.store = store
+        self.rng = np.random.default_rng(config.seed)
+        torch.manual_seed(config.seed)
+        if config.torch_threads:
+            torch.set_num_threads(config.torch_threads)
+
+        self.env = self.task.make()
+        obs, _ = self.env.reset(seed=config.seed)
+        unwrapped = self.env.unwrapped
+        self.k = self.task.subgoal_period
+        self.higher_steps = self.task.horizon // self.k
+        obs_dim = obs["observation"].shape[0]
+        self.state_dim = obs_dim - self.task.context_dims
+        goal_dim = obs["desired_goal"].shape[0]
+        action_dim = self.env.action_space.shape[0]
+        self.subgoal_low = np.asarray(unwrapped.subgoal_low, np.float32)
+        self.subgoal_high = np.asarray(unwrapped.subgoal_high, np.float32)
+
+        # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1)
+        self.lower = GoalSAC(obs_dim, goal_dim, action_dim, config.lower, seed=config.seed)
+        self.lower_buffer = self._buffer(self.task.horizon, action_dim, config.lower)
+        # higher level: π_U trained by DIPPER (eq. 15), or by SAC for the HIER baseline
+        self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
+        if config.algo == "hier":
+            self.higher_sac = GoalSAC(obs_dim, goal_dim, goal_dim, config.lower, seed=config.seed + 1)
+            self.higher_buffer = self._buffer(self.higher_steps, goal_dim, config.lower)
+        else:
+            self.policy = SubgoalPolicy(
+                obs_dim + goal_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers
+            )
+            self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.higher_lr)
+            self.lam = 0.0 if config.algo == "dipper-no-v" else config.lam
+        self.preferences = PreferenceDataset()
+        self.teacher = ScriptedTeacher(config.teacher_model, seed=config.seed) if config.teacher == "scripted" else None
+
+        self.env_steps = 0
+        self.episodes = 0
+        self.sac_updates = 0
+        self.dpo_updates = 0
+        self.labels_given = 0  # by the in-process teacher, counted against the budget
+        self.last_label_id = 0
+        self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_length * config.feedback_every)
+        self.segment_cache: dict[int, Segment] = {}
+        self.recent = {"success": deque(maxlen=config.log_every), "subgoal_distance": deque(maxlen=config.log_every)}
+        self.last_losses: dict[str, float] = {}
+        self.last_eval: dict[str, float] = {}
+
+    def _buffer(self, horizon: int, action_dim: int, sac: "SACConfig") -> HERBuffer:  # noqa: F821
+        goal_dim = self.subgoal_low.shape[0]
+        return HERBuffer(
+            capacity_episodes=max(1, sac.buffer_episodes),
+            horizon=horizon,
+            state_dim=self.state_dim,
+            context_dim=self.task.context_dims,
+            goal_dim=goal_dim,
+            action_dim=action_dim,
+            replay_k=sac.replay_k,
+            distance_threshold=sac.distance_threshold,
+        )
+
+    # -- acting -----------------------------------------------------------------------------------
+    def higher_inputs(self, obs: np.ndarray | torch.Tensor, goal: np.ndarray | torch.Tensor) -> torch.Tensor:
+        x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)], -1)
+        return self.higher_normalizer.normalize(x)
+
+    def propose_subgoal(self, obs: np.ndarray, goal: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray]:
+        """g_t ~ π_U(·|s_t, g*): returns the subgoal and the same point scaled to [-1, 1]."""
+        half = (self.subgoal_high - self.subgoal_low) / 2
+        if self.config.algo == "hier":
+            action = self.higher_sac.act(obs, goal, explore=explore).astype(np.float32)
+            return self.subgoal_low + (action + 1) * half, action
+        with torch.no_grad():
+            subgoal = self.policy.sample(self.higher_inputs(obs, goal), deterministic=not explore).numpy()
+        return subgoal, (subgoal - self.subgoal_low) / half - 1
+
+    def run_episode(self, env, obs: dict, explore: bool) -> Episode:
+        """One hierarchical rollout: a subgoal every k steps, k primitive actions toward it."""
+        unwrapped = env.unwrapped
+        goal = obs["desired_goal"].copy()
+        context = obs["observation"][self.state_dim :].copy()
+        states, achieved, actions, replay = [obs["observation"][: self.state_dim]], [obs["achieved_goal"]], [], []
+        replay.append(unwrapped.get_replay_state())
+        subgoals, higher_actions = [], []
+        info = {"is_success": False}
+        for _ in range(self.higher_steps):
+            subgoal, higher_action = self.propose_subgoal(obs["observation"], goal, explore)
+            subgoals.append(subgoal)
+            higher_actions.append(higher_action)
+            for _ in range(self.k):
+                action = self.lower.act(obs["observation"], subgoal, explore=explore)
+                obs, _, _, _, info = env.step(action)
+                states.append(obs["observation"][: self.state_dim])
+                achieved.append(obs["achieved_goal"])
+                actions.append(action)
+                replay.append(unwrapped.get_replay_state())
+        return Episode(
+            context=context,
+            desired_goal=goal,
+            state=np.asarray(states, np.float32),
+            achieved=np.asarray(achieved, np.float32),
+            action=np.asarray(actions, np.float32),
+            replay_states=np.asarray(replay, np.float32),
+            subgoals=np.asarray(subgoals, np.float32),
+            higher_actions=np.asarray(higher_actions, np.float32),
+            success=bool(info["is_success"]),
+        )
+
+    # -- preference data --------------------------------------------------------------------------
+    def cut_segments(self, episode: Episode) -> list[Segment]:
+        """Non-overlapping segments of ``segment_length`` higher-level steps, with the teacher's measure."""
+        k, length = self.k, self.config.segment_length
+        windows = np.arange(self.higher_steps)[:, None] * k + np.arange(k + 1)  # (H, k + 1) step indices
+        achieved = episode.achieved[windows]
+        progress = self.task.progress(self.env, achieved)  # env still holds this episode's maze and goal
+        segments = []
+        for start in range(0, self.higher_steps - length + 1, length):
+            steps = slice(start, start + length)
+            segments.append(
+                Segment(
+                    env=self.config.env,
+                    episode=self.episodes,
+                    start_step=start,
+                    desired_goal=episode.desired_goal,
+                    higher_obs=episode.state[windows[steps, 0]],
+                    subgoals=episode.subgoals[steps],
+                    achieved=achieved[steps],
+                    replay_states=episode.replay_states[windows[steps]],
+                    step_rewards=progress[steps].astype(np.float32),
+                    context=episode.context,
+                )
+            )
+        return segments
+
+    def feedback_round(self) -> None:
+        """Send pairs of recent segments to the store; a scripted teacher labels them at once."""
+        count = min(self.config.pairs_per_feedback, len(self.candidates) // 2)
+        if count == 0:
+            return
+        chosen = self.rng.choice(len(self.candidates), size=2 * count, replace=False)
+        segments = [self.candidates[i] for i in chosen]
+        self.store.add_segments(segments)
+        self.segment_cache.update({s.id: s for s in segments})
+        pairs = [(segments[2 * i], segments[2 * i + 1]) for i in range(count)]
+        pair_ids = self.store.add_pairs([(a.id, b.id) for a, b in pairs])
+        if self.teacher is None:
+            return
+        for pair_id, (left, right) in zip(pair_ids, pairs):
+            if self.labels_given >= self.config.label_budget:
+                break
+            self.store.add_label(pair_id, TEACHER_NAME, self.teacher.label(left.step_rewards, right.step_rewards))
+            self.labels_given += 1
+
+    def ingest_labels(self) -> int:
+        """Fold every label stored since the last call into the DPO dataset ("skip" is dropped)."""
+        labels = self.store.labels_after(self.last_label_id)
+        for label in labels:
+            self.last_label_id = label.id
+            if label.p_left is None:
+                continue
+            first, second = (self._segment(i) for i in (label.segment_1_id, label.segment_2_id))
+            self.preferences.add(first, second, label.p_left)
+        return len(labels)
+
+    def _segment(self, segment_id: int) -> Segment:
+        if segment_id not in self.segment_cache:
+            self.segment_cache[segment_id] = self.store.segment(segment_id)
+        return self.segment_cache[segment_id]
+
+    # -- learning ---------------------------------------------------------------------------------
+    def lower_update(self) -> dict[str, float]:
+        """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18)."""
+        losses: dict[str, float] = {}
+        for _ in range(self.config.n_batches):
+            losses = self.lower.update(self.lower_buffer.sample(self.config.lower.batch_size, self.rng))
+            self.sac_updates += 1
+        return {f"lower_{name}": value for name, value in losses.items()}
+
+    def higher_update(self) -> dict[str, float]:
+        """DIPPER on labelled pairs (Algorithm 1, lines 10–14, eq. 15), or SAC for HIER."""
+        if self.config.algo == "hier":
+            losses: dict[str, float] = {}
+            for _ in range(self.config.higher_updates):
+                losses = self.higher_sac.update(self.higher_buffer.sample(self.config.lower.batch_size, self.rng))
+            return {f"higher_{name}": value for name, value in losses.items()}
+        if len(self.preferences) == 0:
+            return {}
+        loss_value = 0.0
+        for _ in range(self.config.higher_updates):
+            obs, goal, subgoals, preference = self.preferences.sample(self.config.higher_batch_size, self.rng)
+            batch, _, length, obs_dim = obs.shape
+            goal = np.broadcast_to(goal[:, :, None, :], (batch, 2, length, goal.shape[-1]))
+            inputs = self.higher_inputs(obs, goal)  # (B, 2, L, D)
+            subgoals_t = torch.as_tensor(subgoals)
+            logp = self.policy.log_prob(inputs, subgoals_t)  # (B, 2, L)
+            flat_obs = torch.as_tensor(obs).reshape(-1, obs_dim)
+            with torch.no_grad():  # eq. 15: V_L^k(s_t, g_t) is a constant weight, not a gradient path
+                values = self.lower.value(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(batch, 2, length)
+            loss = dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], torch.as_tensor(preference),
+                               self.config.alpha, self.lam)
+            if self.config.algo == "dipper-reparam":
+                resampled = self.policy.sample(inputs.reshape(-1, inputs.shape[-1]))
+                loss = loss + feasibility_loss(self.lower.value(flat_obs, resampled), self.lam)
+            self.policy_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.policy_optimizer.step()
+            self.dpo_updates += 1
+            loss_value = float(loss.detach())
+        return {"higher_loss": loss_value}
+
+    def train_episode(self) -> Episode:
+        obs, _ = self.env.reset()
+        episode = self.run_episode(self.env, obs, explore=True)
+        self.env_steps += len(episode.action)
+
+        self.lower_buffer.store_episode(episode.context, episode.state, episode.achieved,
+                                        np.repeat(episode.subgoals, self.k, axis=0), episode.action)
+        sample = self.lower_buffer.sample(len(episode.action), self.rng)
+        self.lower.update_normalizers(sample.obs, sample.goal)
+        higher_obs = np.concatenate(
+            [episode.state[:: self.k][: self.higher_steps], np.broadcast_to(episode.context, (self.higher_steps, episode.context.shape[0]))], 1
+        )
+        self.higher_normalizer.update(np.concatenate([higher_obs, np.broadcast_to(episode.desired_goal, (self.higher_steps, episode.desired_goal.shape[0]))], 1))
+        if self.config.algo == "hier":
+            self.higher_buffer.store_episode(
+                episode.context, episode.state[:: self.k], episode.achieved[:: self.k],
+                np.broadcast_to(episode.desired_goal, (self.higher_steps, episode.desired_goal.shape[0])),
+                episode.higher_actions,
+            )
+            sample = self.higher_buffer.sample(self.higher_steps, self.rng)
+            self.higher_sac.update_normalizers(sample.obs, sample.goal)
+
+        self.candidates.extend(self.cut_segments(episode))
+        self.episodes += 1
+        if self.episodes % self.config.feedback_every == 0:
+            self.feedback_round()
+        self.ingest_labels()
+        self.last_losses = {**self.lower_update(), **self.higher_update()} or self.last_losses
+        self.recent["success"].append(float(episode.success))
+        self.recent["subgoal_distance"].append(episode.subgoal_distance(self.k))
+        return episode
+
+    # -- evaluation -------------------------------------------------------------------------------
+    def evaluate(self, episodes: int, seed: int) -> dict[str, float]:
+        """Deterministic policies on held-out maze seeds: success rate and subgoal distance."""
+        env = self.task.make()
+        results = []
+        for i in range(episodes):
+            obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+            results.append(self.run_episode(env, obs, explore=False))
+        env.close()
+        return {
+            "success_rate": float(np.mean([e.success for e in results])),
+            "subgoal_distance": float(np.mean([e.subgoal_distance(self.k) for e in results])),
+            "episodes": episodes,
+        }
+
+    # -- checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        state = {
+            "config": self.config.to_dict(),
+            "counters": {name: getattr(self, name) for name in
+                         ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given", "last_label_id")},
+            "lower": self.lower.state_dict(),
+            "lower_buffer": self.lower_buffer.state_dict(),
+            "higher_normalizer": self.higher_normalizer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+        }
+        if self.config.algo == "hier":
+            state["higher_sac"] = self.higher_sac.state_dict()
+            state["higher_buffer"] = self.higher_buffer.state_dict()
+        else:
+            state["policy"] = self.policy.state_dict()
+            state["policy_optimizer"] = self.policy_optimizer.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, value in state["counters"].items():
+            setattr(self, name, value)
+        self.lower.load_state_dict(state["lower"])
+        self.lower_buffer.load_state_dict(state["lower_buffer"])
+        self.higher_normalizer.load_state_dict(state["higher_normalizer"])
+        self.rng.bit_generator.state = state["rng"]
+        if self.config.algo == "hier":
+            self.higher_sac.load_state_dict(state["higher_sac"])
+            self.higher_buffer.load_state_dict(state["higher_buffer"])
+        else:
+            self.policy.load_state_dict(state["policy"])
+            self.policy_optimizer.load_state_dict(state["policy_optimizer"])
+        # labels stored before the checkpoint are read again, so the DPO dataset is whole
+        self.last_label_id = 0
+        self.ingest_labels()
+        self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
+
+    def save(self, run_dir: Path) -> None:
+        tmp = run_dir / (CHECKPOINT + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, run_dir / CHECKPOINT)  # never leaves a half-written checkpoint
+
+    def metrics_row(self, started: float, steps_at_start: int) -> dict[str, float]:
+        elapsed = time.perf_counter() - started
+        counts = self.store.counts()
+        return {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "labels": counts["labels"],
+            "pairs": counts["pairs"],
+            "train_success_rate": float(np.mean(self.recent["success"])) if self.recent["success"] else 0.0,
+            "subgoal_distance": float(np.mean(self.recent["subgoal_distance"])) if self.recent["subgoal_distance"] else 0.0,
+            "eval_success_rate": self.last_eval.get("success_rate", float("nan")),
+            "eval_subgoal_distance": self.last_eval.get("subgoal_distance", float("nan")),
+            "sac_updates": self.sac_updates,
+            "dpo_updates": self.dpo_updates,
+            "lower_critic_loss": self.last_losses.get("lower_critic_loss", float("nan")),
+            "lower_actor_loss": self.last_losses.get("lower_actor_loss", float("nan")),
+            "higher_loss": self.last_losses.get("higher_loss", self.last_losses.get("higher_critic_loss", float("nan"))),
+            "wall_time_s": elapsed,
+            "env_steps_per_s": (self.env_steps - steps_at_start) / max(elapsed, 1e-9),
+        }
+
+
+def load_checkpoint(path: Path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise ConfigError(
+            f"checkpoint {path} is unreadable ({type(exc).__name__}); move it away to start over, "
+            "or pick a new --run-dir (nothing was changed)"
+        ) from exc
+
+
+def prepare_run_dir(config: TrainConfig) -> tuple[Path, dict | None]:
+    """Check the run folder before anything is written; return it and its checkpoint, if any."""
+    run_dir = config.resolved_run_dir()
+    config_path = run_dir / CONFIG
+    if config_path.exists():
+        try:
+            saved = json.loads(config_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{config_path} is unreadable ({exc}); fix or remove it, or pick a new --run-dir") from exc
+        config.check_same_experiment(saved)
+    checkpoint = load_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not config_path.exists():
+        config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    return run_dir, checkpoint
+
+
+def train(config: TrainConfig, progress: bool = True) -> Trainer:
+    """Train until ``config.steps`` env steps, resuming from the run folder's checkpoint."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    config.validate()
+    run_dir, checkpoint = prepare_run_dir(config)
+    config.run_dir = str(run_dir)
+    store = Store.for_run(run_dir)
+    trainer = Trainer(config, store)
+    if checkpoint is not None:
+        trainer.load_state_dict(checkpoint)
+    metrics_path = run_dir / METRICS
+    writer_file = metrics_path.open("a", newline="")
+    writer: csv.DictWriter | None = None
+    started, steps_at_start = time.perf_counter(), trainer.env_steps
+
+    columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+               TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, disable=not progress, transient=False) as bar:
+        task_id = bar.add_task(f"{config.env} {config.algo}", total=config.steps, completed=trainer.env_steps, status="")
+        while trainer.env_steps < config.steps:
+            trainer.train_episode()
+            if config.eval_every and trainer.episodes % config.eval_every == 0:
+                trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)
+            if trainer.episodes % config.log_every == 0 or trainer.env_steps >= config.steps:
+                row = trainer.metrics_row(started, steps_at_start)
+                if writer is None:
+                    writer = csv.DictWriter(writer_file, fieldnames=list(row))
+                    if metrics_path.stat().st_size == 0:
+                        writer.writeheader()
+                writer.writerow(row)
+                writer_file.flush()
+                status = (f"labels {row['labels']}  success {row['train_success_rate']:.2f}  "
+                          f"eval {row['eval_success_rate']:.2f}  "
+                          f"critic {row['lower_critic_loss']:.3f}  higher {row['higher_loss']:.3f}")
+                bar.update(task_id, completed=trainer.env_steps, status=status)
+            else:
+                bar.update(task_id, completed=trainer.env_steps)
+            if trainer.episodes % config.checkpoint_every == 0:
+                trainer.save(run_dir)
+    trainer.save(run_dir)
+    writer_file.close()
+    return trainer
