@@ -221,16 +221,23 @@ class EnsembleMLP(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound, generator=generator)))
             self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound, generator=generator)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, in) -> (n, B, out)."""
-        h = x.expand(self.n, *x.shape)
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = torch.baddbmm(b, h, w)
-            if i < last:
-                # In place: baddbmm's backward needs only its inputs, and a fresh ReLU output
-                # would cost a large allocation (page faults) per layer.
-                h.relu_()
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """(B, d_1), ..., (B, d_k) with sum d_i = in -> (n, B, out); as if the inputs were concatenated.
+
+        The first layer multiplies each input by its own slice of the weight, so no concatenated
+        copy is made and autograd computes input gradients only for inputs that require them
+        (the actor loss needs dQ/da, not dQ/d(obs, goal)).
+        """
+        w, b = self.weights[0], self.biases[0]
+        h, start = b, 0
+        for x in inputs:
+            end = start + x.shape[-1]
+            h = torch.baddbmm(h, x.expand(self.n, *x.shape), w[:, start:end])
+            start = end
+        for w, b in zip(self.weights[1:], self.biases[1:]):
+            # ReLU in place: baddbmm's backward needs only its inputs, so overwriting its output
+            # is safe and saves one (n, B, hidden) tensor and one memory pass per layer.
+            h = torch.baddbmm(b, h.relu_(), w)
         return h
 
 
@@ -279,8 +286,8 @@ class GoalSAC:
         self.critic_target = EnsembleMLP(2, obs_dim + goal_dim + action_dim, c.hidden, c.layers, 1, init_gen).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, foreach=True)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=c.lr_critic, foreach=True)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=c.lr_critic, fused=True)
         self.obs_normalizer = Normalizer(obs_dim, c.norm_eps, c.norm_clip, self.device)
         self.goal_normalizer = Normalizer(goal_dim, c.norm_eps, c.norm_clip, self.device)
         self._online = list(self.critic.parameters())
@@ -352,7 +359,7 @@ class GoalSAC:
         x = self._inputs(obs, goal).reshape(-1, self.obs_dim + self.goal_dim)
         with frozen(self.actor, self.critic):
             action = torch.tanh(self._policy(x)[0])
-            q = self.critic(torch.cat([x, action], dim=-1)).amin(dim=0).squeeze(-1)
+            q = self.critic(x, action).amin(dim=0).squeeze(-1)
         return q[0] if single else q
 
     # ----- learning -------------------------------------------------------------------------------
@@ -368,9 +375,9 @@ class GoalSAC:
         # clipped to the return range [-1/(1-gamma), 0] of the sparse -1/0 reward.
         with torch.no_grad():
             next_action, next_log_prob = self._sample(x_next)
-            next_q = self.critic_target(torch.cat([x_next, next_action], dim=-1)).amin(dim=0).squeeze(-1)
+            next_q = self.critic_target(x_next, next_action).amin(dim=0).squeeze(-1)
             target = (reward + c.gamma * (next_q - c.alpha * next_log_prob)).clamp(-1.0 / (1.0 - c.gamma), 0.0)
-        q = self.critic(torch.cat([x, action], dim=-1)).squeeze(-1)
+        q = self.critic(x, action).squeeze(-1)
         critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -380,7 +387,7 @@ class GoalSAC:
         # critics are frozen so the backward computes no critic weight gradients.
         pi_action, log_prob = self._sample(x)
         with frozen(self.critic):
-            q_pi = self.critic(torch.cat([x, pi_action], dim=-1)).amin(dim=0).squeeze(-1)
+            q_pi = self.critic(x, pi_action).amin(dim=0).squeeze(-1)
         actor_loss = (c.alpha * log_prob - q_pi).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()

@@ -24,7 +24,7 @@ from db import Segment, Store
 from trainer.config import ConfigError, TrainConfig
 from trainer.higher import SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss
-from trainer.sac import GoalSAC, HERBuffer, Normalizer
+from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import ScriptedTeacher
 
@@ -139,10 +139,10 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self.last_eval: dict[str, float] = {}
 
-    def _buffer(self, horizon: int, action_dim: int, sac: "SACConfig") -> HERBuffer:  # noqa: F821
+    def _buffer(self, horizon: int, action_dim: int, sac: SACConfig) -> HERBuffer:
         goal_dim = self.subgoal_low.shape[0]
         return HERBuffer(
-            capacity_episodes=max(1, sac.buffer_episodes),
+            n_episodes=max(1, sac.buffer_episodes),
             horizon=horizon,
             state_dim=self.state_dim,
             context_dim=self.task.context_dims,

@@ -1,0 +1,141 @@
+"""DIPPER, DIPPER-reparam, DIPPER-NO-V and HIER on the four-room maze with the scripted teacher.
+
+Each variant trains through the real CLI (`dipper train`) with the same budget of env steps and
+labels, then `dipper eval` scores it on held-out maze seeds. Reports eval success, labels used,
+subgoal distance, wall time, env steps/s and peak memory (RSS of the training process), writes
+`benchmarks/results/maze.csv` and a PNG of the success curves.
+
+    python benchmarks/maze.py --steps 150000 --jobs 2          # the full comparison
+    python benchmarks/maze.py --steps 5000 --algos dipper       # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parent.parent
+ALGOS = ("dipper", "dipper-reparam", "dipper-no-v", "hier")
+
+
+def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[str]:
+    return [
+        sys.executable, "-m", "app.cli", "train", "--env", "maze", "--algo", algo, "--teacher", "scripted",
+        "--steps", str(args.steps), "--seed", str(args.seed), "--run-dir", str(run_dir),
+        "--label-budget", str(args.label_budget), "--eval-every", str(args.eval_every),
+        "--eval-episodes", str(args.eval_episodes), "--torch-threads", str(args.torch_threads),
+        *args.extra,
+    ]
+
+
+def watch(processes: dict[str, subprocess.Popen], peaks: dict[str, float], started: dict[str, float],
+          finished: dict[str, float]) -> None:
+    while any(p.poll() is None for p in processes.values()):
+        for algo, process in processes.items():
+            if process.poll() is None:
+                try:
+                    peaks[algo] = max(peaks.get(algo, 0.0), psutil.Process(process.pid).memory_info().rss / 2**30)
+                except psutil.NoSuchProcess:
+                    pass
+            elif algo not in finished:
+                finished[algo] = time.perf_counter() - started[algo]
+        time.sleep(0.5)
+    for algo in processes:
+        finished.setdefault(algo, time.perf_counter() - started[algo])
+
+
+def read_curve(run_dir: Path) -> list[dict[str, float]]:
+    with (run_dir / "metrics.csv").open() as handle:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=150_000, help="env steps per variant (same budget each)")
+    parser.add_argument("--label-budget", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    parser.add_argument("--jobs", type=int, default=2, help="variants trained at once (the machine has 2 cores)")
+    parser.add_argument("--torch-threads", type=int, default=1)
+    parser.add_argument("--eval-every", type=int, default=100, help="episodes between the curve's eval points")
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--final-eval-episodes", type=int, default=100, help="held-out mazes for the final score")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("extra", nargs="*", help="more `dipper train` flags after --, e.g. -- --lower.hidden 256")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    results = []
+    for batch_start in range(0, len(args.algos), args.jobs):
+        batch = args.algos[batch_start : batch_start + args.jobs]
+        processes, peaks, started, finished = {}, {}, {}, {}
+        for algo in batch:
+            run_dir = args.out / f"maze__{algo}__{args.seed}"
+            shutil.rmtree(run_dir, ignore_errors=True)
+            log = (args.out / f"maze__{algo}.log").open("w")
+            started[algo] = time.perf_counter()
+            processes[algo] = subprocess.Popen(train_command(args, algo, run_dir), cwd=ROOT, stdout=log, stderr=log)
+        watch(processes, peaks, started, finished)
+        for algo in batch:
+            run_dir = args.out / f"maze__{algo}__{args.seed}"
+            if processes[algo].returncode != 0:
+                print(f"{algo}: training failed, see {args.out / f'maze__{algo}.log'}", file=sys.stderr)
+                continue
+            evaluation = subprocess.run(
+                [sys.executable, "-m", "app.cli", "eval", "--run-dir", str(run_dir),
+                 "--episodes", str(args.final_eval_episodes), "--seed", str(args.seed + 1)],
+                cwd=ROOT, capture_output=True, text=True, check=True,
+            )
+            score = json.loads(evaluation.stdout.strip().splitlines()[-1])
+            curve = read_curve(run_dir)
+            results.append({
+                "algo": algo,
+                "env_steps": int(curve[-1]["env_steps"]),
+                "eval_success_rate": score["success_rate"],
+                "subgoal_distance": score["subgoal_distance"],
+                "labels": score["labels"],
+                "wall_time_min": finished[algo] / 60,
+                "env_steps_per_s": curve[-1]["env_steps"] / finished[algo],
+                "peak_rss_gb": peaks.get(algo, float("nan")),
+                "curve": curve,
+            })
+            print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
+
+    with (args.out / "maze.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=[k for k in results[0] if k != "curve"])
+        writer.writeheader()
+        writer.writerows({k: v for k, v in r.items() if k != "curve"} for r in results)
+    plot(results, args.out / "maze.png")
+    print(f"wrote {args.out / 'maze.csv'} and {args.out / 'maze.png'}")
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (success_ax, distance_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    for result in results:
+        curve = [row for row in result["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
+        steps = [row["env_steps"] for row in curve]
+        success_ax.plot(steps, [row["eval_success_rate"] for row in curve], label=result["algo"])
+        distance_ax.plot([r["env_steps"] for r in result["curve"]], [r["subgoal_distance"] for r in result["curve"]],
+                         label=result["algo"])
+    success_ax.set(xlabel="env steps", ylabel="eval success rate (held-out mazes)", ylim=(0, 1), title="Four-room maze")
+    distance_ax.set(xlabel="env steps", ylabel="subgoal distance (m)", title="‖subgoal − achieved after k steps‖")
+    success_ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""`dipper train` and `dipper eval` through the real console script, as a user runs them."""
+
+import csv
+import hashlib
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SMALL = [
+    "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "20",
+    "--higher-hidden", "32", "--higher-layers", "1", "--higher-batch-size", "8",
+    "--segment-length", "3", "--feedback-every", "1", "--pairs-per-feedback", "2",
+    "--eval-every", "2", "--eval-episodes", "1",
+    "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
+]
+
+
+def dipper(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=600,
+                          cwd=Path(__file__).resolve().parent.parent)
+
+
+def folder_digest(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def metrics(run_dir: Path) -> list[dict[str, str]]:
+    with (run_dir / "metrics.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory) -> Path:
+    run_dir = tmp_path_factory.mktemp("runs") / "maze"
+    result = dipper("train", "--env", "maze", "--algo", "dipper", "--teacher", "scripted", "--steps", "450",
+                    "--seed", "3", "--run-dir", str(run_dir), *SMALL)
+    assert result.returncode == 0, result.stderr
+    return run_dir
+
+
+def test_train_writes_metrics_checkpoint_and_labels(trained_run):
+    rows = metrics(trained_run)
+    assert [int(r["env_steps"]) for r in rows] == [225, 450]
+    assert (trained_run / "checkpoint.pt").stat().st_size > 0
+    assert int(rows[-1]["dpo_updates"]) > 0 and int(rows[-1]["sac_updates"]) == 20
+    with sqlite3.connect(trained_run / "dipper.db") as db:
+        assert db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == 4
+        labels = db.execute("SELECT annotator, preference FROM labels").fetchall()
+    assert len(labels) == 4 and {a for a, _ in labels} == {"scripted-teacher"}
+    assert int(rows[-1]["labels"]) == 4
+
+
+def test_eval_prints_one_json_line(trained_run):
+    result = dipper("eval", "--run-dir", str(trained_run), "--episodes", "2", "--seed", "1")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 1
+    report = json.loads(lines[0])
+    assert 0.0 <= report["success_rate"] <= 1.0
+    assert 0.0 < report["subgoal_distance"] < 1.0  # metres on a 0.6 m maze
+    assert report["env_steps"] == 450 and report["episodes"] == 2
+
+
+def test_rerun_resumes_from_the_checkpoint(trained_run):
+    result = dipper("train", "--env", "maze", "--algo", "dipper", "--teacher", "scripted", "--steps", "675",
+                    "--seed", "3", "--run-dir", str(trained_run), *SMALL)
+    assert result.returncode == 0, result.stderr
+    rows = metrics(trained_run)
+    assert [int(r["env_steps"]) for r in rows] == [225, 450, 675]  # continued, not restarted
+    assert int(rows[-1]["sac_updates"]) == 30
+    with sqlite3.connect(trained_run / "dipper.db") as db:
+        assert db.execute("SELECT COUNT(*) FROM labels").fetchone()[0] == 6
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "moon"], "unknown env 'moon'"),
+        (["--algo", "ppo"], "unknown algo 'ppo'"),
+        (["--steps", "-5"], "--steps must be >= 0"),
+        (["--seed", "3", "--alpha", "0.7"], "made by another config"),
+    ],
+)
+def test_bad_input_exits_2_and_changes_nothing(trained_run, args, message):
+    before = folder_digest(trained_run)
+    result = dipper("train", "--run-dir", str(trained_run), *SMALL, *args)
+    assert result.returncode == 2
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert folder_digest(trained_run) == before
+
+
+def test_unreadable_checkpoint_is_reported_and_kept(tmp_path):
+    run_dir = tmp_path / "broken"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    result = dipper("train", "--run-dir", str(run_dir), "--steps", "10", *SMALL)
+    assert result.returncode == 2
+    assert "unreadable" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert (run_dir / "checkpoint.pt").read_bytes() == b"not a checkpoint"
+    assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt"]
+    missing = dipper("eval", "--run-dir", str(tmp_path / "nothing"))
+    assert missing.returncode == 2 and "dipper train" in missing.stderr
+
+
+def test_unbuilt_commands_say_so():
+    result = dipper("serve")
+    assert result.returncode == 2 and "not built yet" in result.stderr

@@ -1,0 +1,35 @@
+"""π_U's log-density matches torch.distributions' tanh-Gaussian, and samples stay in the box."""
+
+import numpy as np
+import torch
+from torch.distributions import Normal, TransformedDistribution
+from torch.distributions.transforms import AffineTransform, TanhTransform
+
+from trainer.higher import SubgoalPolicy
+
+
+def test_log_prob_matches_transformed_normal():
+    torch.manual_seed(0)
+    low, high = np.array([1.0, 0.4, 0.42]), np.array([1.6, 1.1, 0.43])
+    policy = SubgoalPolicy(5, low, high, hidden=16, layers=2)
+    inputs = torch.randn(7, 5)
+    subgoals = policy.sample(inputs)
+    assert torch.all(subgoals >= torch.tensor(low, dtype=torch.float32))
+    assert torch.all(subgoals <= torch.tensor(high, dtype=torch.float32))
+    mean, log_std = policy._gaussian(inputs)
+    half = torch.tensor((high - low) / 2, dtype=torch.float32)
+    reference = TransformedDistribution(
+        Normal(mean, log_std.exp()),
+        [TanhTransform(), AffineTransform(loc=torch.tensor(low, dtype=torch.float32) + half, scale=half)],
+    )
+    expected = reference.log_prob(subgoals).sum(-1)
+    torch.testing.assert_close(policy.log_prob(inputs, subgoals), expected, rtol=1e-3, atol=1e-3)
+
+
+def test_sample_is_differentiable_and_deterministic_mode_is_the_mean():
+    policy = SubgoalPolicy(4, np.zeros(2), np.ones(2), hidden=8, layers=1)
+    inputs = torch.randn(3, 4)
+    policy.sample(inputs).sum().backward()
+    assert all(p.grad is not None for p in policy.parameters())
+    mean, _ = policy._gaussian(inputs)
+    torch.testing.assert_close(policy.sample(inputs, deterministic=True), (torch.tanh(mean) + 1) / 2)
