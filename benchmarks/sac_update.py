@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import statistics
 import sys
 import time
@@ -124,25 +125,33 @@ def main() -> None:
     for run in runners.values():  # warm-up: allocator, MKL/oneDNN kernels, Adam state
         run(3)
     rates: dict[str, list[float]] = {name: [] for name in runners}
+    load_before = os.getloadavg()[0]
     for r in range(args.rounds):
         order = list(runners) if r % 2 == 0 else list(reversed(runners))
         for name in order:
             start = time.perf_counter()
             runners[name](args.updates)
             rates[name].append(args.updates / (time.perf_counter() - start))
+    load_after = os.getloadavg()[0]
 
-    (ours_name, sb3_name) = runners
+    sb3_name = list(runners)[1]
     sb3_median = statistics.median(rates[sb3_name])
-    rows = []
     print(
         f"\nSAC update, {args.layers}x{args.hidden}, batch {args.batch_size}, inputs {STATE + CONTEXT + GOAL}, "
-        f"action {ACTION}, {args.threads} threads, {args.rounds} rounds x {args.updates} updates"
+        f"action {ACTION}, {args.threads} threads, {args.rounds} rounds x {args.updates} updates, "
+        f"load average {load_before:.2f} -> {load_after:.2f}"
     )
-    print(f"{'implementation':<28} {'median upd/s':>12} {'min':>8} {'max':>8} {'ms/upd':>8} {'vs sb3':>7}")
+    print(f"{'implementation':<28} {'median upd/s':>12} {'min':>8} {'max':>8} {'ms/upd':>8} {'vs sb3':>7} {'paired':>7}")
+    rows = []
     for name, values in rates.items():
         median = statistics.median(values)
+        # Ratio of medians, and the median of per-round ratios (adjacent blocks see similar load).
         ratio = median / sb3_median
-        print(f"{name:<28} {median:>12.2f} {min(values):>8.2f} {max(values):>8.2f} {1e3 / median:>8.1f} {ratio:>6.2f}x")
+        paired = statistics.median(v / s for v, s in zip(values, rates[sb3_name]))
+        print(
+            f"{name:<28} {median:>12.2f} {min(values):>8.2f} {max(values):>8.2f} {1e3 / median:>8.1f} "
+            f"{ratio:>6.2f}x {paired:>6.2f}x"
+        )
         rows.append(
             {
                 "implementation": name,
@@ -156,7 +165,10 @@ def main() -> None:
                 "min_updates_per_s": round(min(values), 3),
                 "max_updates_per_s": round(max(values), 3),
                 "ratio_vs_sb3": round(ratio, 3),
+                "paired_ratio_vs_sb3": round(paired, 3),
                 "per_round_updates_per_s": " ".join(f"{v:.2f}" for v in values),
+                "load_avg_before": round(load_before, 2),
+                "load_avg_after": round(load_after, 2),
                 "torch": torch.__version__,
             }
         )

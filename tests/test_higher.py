@@ -16,7 +16,7 @@ def test_log_prob_matches_transformed_normal():
     subgoals = policy.sample(inputs)
     assert torch.all(subgoals >= torch.tensor(low, dtype=torch.float32))
     assert torch.all(subgoals <= torch.tensor(high, dtype=torch.float32))
-    mean, log_std = policy._gaussian(inputs)
+    mean, log_std = policy._gaussian(inputs, None)
     half = torch.tensor((high - low) / 2, dtype=torch.float32)
     reference = TransformedDistribution(
         Normal(mean, log_std.exp()),
@@ -31,5 +31,14 @@ def test_sample_is_differentiable_and_deterministic_mode_is_the_mean():
     inputs = torch.randn(3, 4)
     policy.sample(inputs).sum().backward()
     assert all(p.grad is not None for p in policy.parameters())
-    mean, _ = policy._gaussian(inputs)
+    mean, _ = policy._gaussian(inputs, None)
     torch.testing.assert_close(policy.sample(inputs, deterministic=True), (torch.tanh(mean) + 1) / 2)
+
+
+def test_anchored_policy_starts_at_its_anchor():
+    torch.manual_seed(1)
+    policy = SubgoalPolicy(4, np.zeros(2), np.ones(2), hidden=8, layers=1)
+    torch.nn.init.zeros_(policy.net[-1].weight)
+    torch.nn.init.zeros_(policy.net[-1].bias)
+    anchor = torch.tensor([[0.2, 0.9], [0.5, 0.1]])
+    torch.testing.assert_close(policy.sample(torch.randn(2, 4), anchor, deterministic=True), anchor)

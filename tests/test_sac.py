@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import io
-import resource
+import os
 
 import numpy as np
 import pytest
@@ -90,20 +90,22 @@ def test_her_buffer_is_a_ring_over_episodes() -> None:
 
 def _rss_bytes() -> int:
     with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize()
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
-@pytest.mark.skipif(not hasattr(resource, "getpagesize") or not __import__("os").path.exists("/proc/self/statm"), reason="needs /proc")
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="reads resident memory from /proc")
 def test_default_buffer_is_small_and_lazily_resident() -> None:
     """A.2.1's 1e7 transitions of the maze lower level (225 steps, S=3, C=110, G=3, A=4)."""
     before = _rss_bytes()
     buffer = HERBuffer(SACConfig().buffer_episodes, 225, state_dim=3, context_dim=110, goal_dim=3, action_dim=4)
-    for _ in range(10):
-        buffer.store_episode(np.ones(110), np.ones((226, 3)), np.ones((226, 3)), np.ones((225, 3)), np.ones((225, 4)))
-    total = sum(a.nbytes for a in (buffer.context, buffer.state, buffer.achieved, buffer.goal, buffer.action))
     assert buffer.n_episodes * buffer.horizon >= 9_999_000
-    assert total < 0.6e9  # full: 0.54 GB, 110 maze cells stored once per episode
-    assert _rss_bytes() - before < 50e6  # untouched np.zeros pages are not resident
+    assert _rss_bytes() - before < 50e6  # np.zeros pages are only mapped once written
+    episode = (np.ones(110), np.ones((226, 3)), np.ones((226, 3)), np.ones((225, 3)), np.ones((225, 4)))
+    for _ in range(buffer.n_episodes):
+        buffer.store_episode(*episode)
+    assert buffer.full
+    # Full: 0.54 GB resident, since the 110 maze cells are stored once per episode, not per step.
+    assert _rss_bytes() - before < 0.6e9
 
 
 def test_normalizer_matches_numpy_and_clips() -> None:

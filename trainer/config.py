@@ -11,6 +11,7 @@ from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
 ALGOS = ("dipper", "dipper-reparam", "dipper-no-v", "hier")
+ANCHORS = ("goal", "state", "none")
 TEACHERS = ("scripted", "none")
 
 
@@ -42,6 +43,9 @@ class TrainConfig:
     """episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
     """pairs formed (and labelled by a scripted teacher) each feedback round"""
+    subgoal_anchor: str = "goal"
+    """where the higher level's subgoals start from: goal (offsets from the desired goal g*),
+    state (offsets from the achieved goal, as HIRO) or none (absolute points in the box)"""
     alpha: float = 0.1
     """KL weight α of eq. 5 and 15"""
     lam: float = 0.05
@@ -82,6 +86,10 @@ class TrainConfig:
             raise ConfigError(f"unknown env {self.env!r}; use --env with one of: {', '.join(TASKS)}")
         if self.algo not in ALGOS:
             raise ConfigError(f"unknown algo {self.algo!r}; use --algo with one of: {', '.join(ALGOS)}")
+        if self.subgoal_anchor not in ANCHORS:
+            raise ConfigError(
+                f"unknown subgoal anchor {self.subgoal_anchor!r}; use --subgoal-anchor with one of: {', '.join(ANCHORS)}"
+            )
         if self.teacher not in TEACHERS:
             raise ConfigError(f"unknown teacher {self.teacher!r}; use --teacher with one of: {', '.join(TEACHERS)}")
         for name in ("steps", "label_budget", "eval_every", "torch_threads"):

@@ -22,9 +22,13 @@ def mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
 
 
 class SubgoalPolicy(nn.Module):
-    """π_U(g | s, g*) with g = low + (tanh(u) + 1)/2 · (high − low), u ~ N(μ(s, g*), σ(s, g*)).
+    """π_U(g | s, g*) with g = low + (tanh(u) + 1)/2 · (high − low), u ~ N(μ, σ(s, g*)).
 
-    Inputs are normalised by the caller (the trainer owns the normaliser, shared with checkpoints).
+    μ = atanh(a) + f(s, g*), where a is an optional *anchor* point in the box mapped to [-1, 1]
+    (the desired goal g*, or the current achieved goal as HIRO's relative subgoals do): at
+    initialisation f ≈ 0, so the policy starts by proposing its anchor and learns offsets from it.
+    Without an anchor, μ = f(s, g*) (absolute subgoals). Inputs are normalised by the caller (the
+    trainer owns the normaliser, saved in its checkpoints).
     """
 
     def __init__(self, input_dim: int, subgoal_low: np.ndarray, subgoal_high: np.ndarray, hidden: int, layers: int):
@@ -35,26 +39,32 @@ class SubgoalPolicy(nn.Module):
         self.register_buffer("half_range", (high - low) / 2)
         self.subgoal_dim = int(low.shape[0])
         self.net = mlp(input_dim, 2 * self.subgoal_dim, hidden, layers)
+        # a near-zero last layer: the first subgoals are the anchor (or the box centre) with σ = 1 in u
+        nn.init.uniform_(self.net[-1].weight, -1e-3, 1e-3)
+        nn.init.zeros_(self.net[-1].bias)
 
-    def _gaussian(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(inputs).chunk(2, dim=-1)
+    def _gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        offset, log_std = self.net(inputs).chunk(2, dim=-1)
+        mean = offset if anchor is None else self._unsquash(anchor, margin=1e-3) + offset
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _unsquash(self, subgoal: torch.Tensor, margin: float) -> torch.Tensor:
+        return torch.atanh(((subgoal - self.low) / self.half_range - 1).clamp(-1 + margin, 1 - margin))
 
     def _squash(self, u: torch.Tensor) -> torch.Tensor:
         return self.low + (torch.tanh(u) + 1) * self.half_range
 
-    def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor) -> torch.Tensor:
+    def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1]."""
-        mean, log_std = self._gaussian(inputs)
-        y = ((subgoal - self.low) / self.half_range - 1).clamp(-1 + 1e-5, 1 - 1e-5)
-        u = torch.atanh(y)
+        mean, log_std = self._gaussian(inputs, anchor)
+        u = self._unsquash(subgoal, margin=1e-5)
         gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
         # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
         log_det = 2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)
         return (gaussian - log_det).sum(dim=-1)
 
-    def sample(self, inputs: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+    def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False) -> torch.Tensor:
         """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy."""
-        mean, log_std = self._gaussian(inputs)
+        mean, log_std = self._gaussian(inputs, anchor)
         u = mean if deterministic else mean + log_std.exp() * torch.randn_like(mean)
         return self._squash(u)

@@ -202,6 +202,22 @@ class HERBuffer:
         next_obs = np.concatenate([self.state[ep, t + 1], context], axis=1)
         return Transition(obs, goal, self.action[ep, t], reward, next_obs)
 
+    _ARRAYS = ("context", "state", "achieved", "goal", "action")
+
+    def state_dict(self) -> dict[str, Any]:
+        """The stored episodes only (not the empty capacity), for checkpoints."""
+        filled = len(self)
+        return {"pos": self.pos, "full": self.full,
+                **{name: getattr(self, name)[:filled].copy() for name in self._ARRAYS}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        filled = len(state["state"])
+        if filled > self.n_episodes or state["state"].shape[1:] != self.state.shape[1:]:
+            raise ValueError(f"saved buffer of shape {state['state'].shape} does not fit {self.state.shape}")
+        for name in self._ARRAYS:
+            getattr(self, name)[:filled] = state[name]
+        self.pos, self.full = int(state["pos"]), bool(state["full"])
+
 
 class EnsembleMLP(nn.Module):
     """``n`` independent ReLU MLPs evaluated together: one ``baddbmm`` per layer on stacked weights.
@@ -222,22 +238,15 @@ class EnsembleMLP(nn.Module):
             self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound, generator=generator)))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        """(B, d_1), ..., (B, d_k) with sum d_i = in -> (n, B, out); as if the inputs were concatenated.
-
-        The first layer multiplies each input by its own slice of the weight, so no concatenated
-        copy is made and autograd computes input gradients only for inputs that require them
-        (the actor loss needs dQ/da, not dQ/d(obs, goal)).
-        """
-        w, b = self.weights[0], self.biases[0]
-        h, start = b, 0
-        for x in inputs:
-            end = start + x.shape[-1]
-            h = torch.baddbmm(h, x.expand(self.n, *x.shape), w[:, start:end])
-            start = end
-        for w, b in zip(self.weights[1:], self.biases[1:]):
-            # ReLU in place: baddbmm's backward needs only its inputs, so overwriting its output
-            # is safe and saves one (n, B, hidden) tensor and one memory pass per layer.
-            h = torch.baddbmm(b, h.relu_(), w)
+        """Inputs (B, d_1), ..., (B, d_k) with sum d_i = in_dim, concatenated -> (n, B, out_dim)."""
+        x = torch.cat(inputs, dim=-1) if len(inputs) > 1 else inputs[0]
+        h = x.expand(self.n, *x.shape)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if i > 0:
+                # ReLU in place: baddbmm's backward needs only its inputs, so overwriting its
+                # output is safe and saves one (n, B, hidden) tensor and memory pass per layer.
+                h = h.relu_()
+            h = torch.baddbmm(b, h, w)
         return h
 
 
@@ -325,7 +334,8 @@ class GoalSAC:
         eps = torch.randn(mean.shape, generator=self.generator, device=self.device)
         u = mean + log_std.exp() * eps
         gaussian_log_prob = -0.5 * eps.square() - log_std - 0.5 * math.log(2 * math.pi)
-        # log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)), stable for large |u| (SAC appendix C).
+        # tanh change of variables (SAC paper, appendix C), with log(1 - tanh(u)^2) written as
+        # 2 (log 2 - u - softplus(-2u)) so it stays finite for large |u|.
         log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
         return torch.tanh(u), (gaussian_log_prob - log_det).sum(dim=-1)
 
@@ -378,7 +388,7 @@ class GoalSAC:
             next_q = self.critic_target(x_next, next_action).amin(dim=0).squeeze(-1)
             target = (reward + c.gamma * (next_q - c.alpha * next_log_prob)).clamp(-1.0 / (1.0 - c.gamma), 0.0)
         q = self.critic(x, action).squeeze(-1)
-        critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()
+        critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()  # sum of both critics' MSE / 2, as SB3
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()

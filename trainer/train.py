@@ -46,7 +46,7 @@ class Episode:
     action: np.ndarray  # (T, A)
     replay_states: np.ndarray  # (T + 1, Q) physics states, to replay clips
     subgoals: np.ndarray  # (H, G) g_t in the subgoal box
-    higher_actions: np.ndarray  # (H, G) the same subgoals in [-1, 1] (HIER's SAC action)
+    higher_actions: np.ndarray  # (H, G) HIER's SAC actions in [-1, 1] (zeros for DIPPER)
     success: bool
 
     def subgoal_distance(self, k: int) -> float:
@@ -61,6 +61,7 @@ class PreferenceDataset:
     def __init__(self) -> None:
         self.obs: list[np.ndarray] = []  # (2, L, S + C)
         self.goal: list[np.ndarray] = []  # (2, G)
+        self.achieved: list[np.ndarray] = []  # (2, L, G) achieved goal when each subgoal was set
         self.subgoals: list[np.ndarray] = []  # (2, L, G)
         self.preference: list[float] = []
 
@@ -71,13 +72,15 @@ class PreferenceDataset:
         pair = (first, second)
         self.obs.append(np.stack([segment_observations(s) for s in pair]))
         self.goal.append(np.stack([s.desired_goal for s in pair]))
+        self.achieved.append(np.stack([s.achieved[:, 0] for s in pair]))
         self.subgoals.append(np.stack([s.subgoals for s in pair]))
         self.preference.append(preference)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
         idx = rng.integers(0, len(self), size=batch_size)
         take = lambda items: np.stack([items[i] for i in idx]).astype(np.float32)  # noqa: E731
-        return take(self.obs), take(self.goal), take(self.subgoals), np.asarray(self.preference, np.float32)[idx]
+        preference = np.asarray(self.preference, np.float32)[idx]
+        return take(self.obs), take(self.goal), take(self.achieved), take(self.subgoals), preference
 
 
 def segment_observations(segment: Segment) -> np.ndarray:
@@ -157,15 +160,24 @@ class Trainer:
         x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)], -1)
         return self.higher_normalizer.normalize(x)
 
-    def propose_subgoal(self, obs: np.ndarray, goal: np.ndarray, explore: bool) -> tuple[np.ndarray, np.ndarray]:
-        """g_t ~ π_U(·|s_t, g*): returns the subgoal and the same point scaled to [-1, 1]."""
+    def anchor(self, goal: np.ndarray, achieved: np.ndarray) -> np.ndarray | None:
+        """The point subgoals are proposed as offsets from (``--subgoal-anchor``)."""
+        return {"goal": goal, "state": achieved, "none": None}[self.config.subgoal_anchor]
+
+    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool) -> tuple[np.ndarray, np.ndarray]:
+        """g_t ~ π_U(·|s_t, g*): returns the subgoal and HIER's SAC action in [-1, 1]."""
+        goal = obs["desired_goal"]
+        anchor = self.anchor(goal, obs["achieved_goal"])
         half = (self.subgoal_high - self.subgoal_low) / 2
         if self.config.algo == "hier":
-            action = self.higher_sac.act(obs, goal, explore=explore).astype(np.float32)
-            return self.subgoal_low + (action + 1) * half, action
+            action = self.higher_sac.act(obs["observation"], goal, explore=explore).astype(np.float32)
+            base = self.subgoal_low + half if anchor is None else anchor  # the same anchors as DIPPER's
+            return np.clip(base + action * half, self.subgoal_low, self.subgoal_high), action
+        anchor_t = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
         with torch.no_grad():
-            subgoal = self.policy.sample(self.higher_inputs(obs, goal), deterministic=not explore).numpy()
-        return subgoal, (subgoal - self.subgoal_low) / half - 1
+            inputs = self.higher_inputs(obs["observation"], goal)
+            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore).numpy()
+        return subgoal, np.zeros_like(subgoal)
 
     def run_episode(self, env, obs: dict, explore: bool) -> Episode:
         """One hierarchical rollout: a subgoal every k steps, k primitive actions toward it."""
@@ -177,7 +189,7 @@ class Trainer:
         subgoals, higher_actions = [], []
         info = {"is_success": False}
         for _ in range(self.higher_steps):
-            subgoal, higher_action = self.propose_subgoal(obs["observation"], goal, explore)
+            subgoal, higher_action = self.propose_subgoal(obs, explore)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
             for _ in range(self.k):
@@ -280,19 +292,21 @@ class Trainer:
             return {}
         loss_value = 0.0
         for _ in range(self.config.higher_updates):
-            obs, goal, subgoals, preference = self.preferences.sample(self.config.higher_batch_size, self.rng)
+            obs, goal, achieved, subgoals, preference = self.preferences.sample(self.config.higher_batch_size, self.rng)
             batch, _, length, obs_dim = obs.shape
             goal = np.broadcast_to(goal[:, :, None, :], (batch, 2, length, goal.shape[-1]))
             inputs = self.higher_inputs(obs, goal)  # (B, 2, L, D)
+            anchor = self.anchor(goal, achieved)
+            anchor = None if anchor is None else torch.as_tensor(anchor)
             subgoals_t = torch.as_tensor(subgoals)
-            logp = self.policy.log_prob(inputs, subgoals_t)  # (B, 2, L)
+            logp = self.policy.log_prob(inputs, subgoals_t, anchor)  # (B, 2, L)
             flat_obs = torch.as_tensor(obs).reshape(-1, obs_dim)
             with torch.no_grad():  # eq. 15: V_L^k(s_t, g_t) is a constant weight, not a gradient path
                 values = self.lower.value(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(batch, 2, length)
             loss = dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], torch.as_tensor(preference),
                                self.config.alpha, self.lam)
             if self.config.algo == "dipper-reparam":
-                resampled = self.policy.sample(inputs.reshape(-1, inputs.shape[-1]))
+                resampled = self.policy.sample(inputs, anchor).reshape(-1, subgoals.shape[-1])
                 loss = loss + feasibility_loss(self.lower.value(flat_obs, resampled), self.lam)
             self.policy_optimizer.zero_grad(set_to_none=True)
             loss.backward()
