@@ -35,18 +35,18 @@ class TrainConfig:
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
 
-    segment_length: int = 5
-    """higher-level steps per preference segment"""
+    segment_length: int = 15
+    """higher-level steps per preference segment (15: a whole maze episode, so the teacher sees where it ends)"""
     label_budget: int = 1000
     """most labels the scripted teacher gives over the run"""
-    feedback_every: int = 5
+    feedback_every: int = 10
     """episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
-    """pairs formed (and labelled by a scripted teacher) each feedback round"""
+    """pairs formed (and labelled by a scripted teacher) each feedback round, from that round's segments"""
     subgoal_anchor: str = "goal"
     """where the higher level's subgoals start from: goal (offsets from the desired goal g*),
     state (offsets from the achieved goal, as HIRO) or none (absolute points in the box)"""
-    alpha: float = 0.1
+    alpha: float = 1.0
     """KL weight α of eq. 5 and 15"""
     lam: float = 0.05
     """primitive-regularisation weight λ of eq. 8 and 15 (dipper-no-v sets it to 0)"""
@@ -58,7 +58,7 @@ class TrainConfig:
     """learning rate of the higher level (A.2.1 pi_lr)"""
     higher_batch_size: int = 64
     """labelled pairs per DPO step"""
-    higher_updates: int = 10
+    higher_updates: int = 2
     """higher-level gradient steps per episode"""
     n_batches: int = 10
     """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle)"""

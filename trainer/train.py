@@ -136,6 +136,7 @@ class Trainer:
         self.dpo_updates = 0
         self.labels_given = 0  # by the in-process teacher, counted against the budget
         self.last_label_id = 0
+        # segments of the last feedback_every episodes; a segment may appear in several pairs
         self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_length * config.feedback_every)
         self.segment_cache: dict[int, Segment] = {}
         self.recent = {"success": deque(maxlen=config.log_every), "subgoal_distance": deque(maxlen=config.log_every)}
@@ -239,14 +240,14 @@ class Trainer:
 
     def feedback_round(self) -> None:
         """Send pairs of recent segments to the store; a scripted teacher labels them at once."""
-        count = min(self.config.pairs_per_feedback, len(self.candidates) // 2)
-        if count == 0:
+        if len(self.candidates) < 2:
             return
-        chosen = self.rng.choice(len(self.candidates), size=2 * count, replace=False)
-        segments = [self.candidates[i] for i in chosen]
-        self.store.add_segments(segments)
-        self.segment_cache.update({s.id: s for s in segments})
-        pairs = [(segments[2 * i], segments[2 * i + 1]) for i in range(count)]
+        picks = [self.rng.choice(len(self.candidates), size=2, replace=False)
+                 for _ in range(self.config.pairs_per_feedback)]
+        fresh = sorted({int(i) for pick in picks for i in pick if self.candidates[i].id is None})
+        self.store.add_segments([self.candidates[i] for i in fresh])
+        self.segment_cache.update({self.candidates[i].id: self.candidates[i] for i in fresh})
+        pairs = [(self.candidates[a], self.candidates[b]) for a, b in picks]
         pair_ids = self.store.add_pairs([(a.id, b.id) for a, b in pairs])
         if self.teacher is None:
             return
