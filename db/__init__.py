@@ -1,16 +1,19 @@
 """The preference store: segments, pairs and labels in SQLite (WAL) or any SQLAlchemy URL.
 
-Public surface: ``Store`` (all reads and writes), ``Segment`` (the typed container a segment travels
-in), ``PREFERENCES`` and ``preference_probability`` (how a label becomes P(segment 1 preferred)).
+Public surface: ``Store`` (all reads and writes, and the web app's leases: ``next_pair``),
+``Segment`` (the typed container a segment travels in), ``PREFERENCES`` and
+``preference_probability`` (how a label becomes P(segment 1 preferred)).
 """
 
 from db.schemas import PREFERENCES, Segment, preference_probability
-from db.store import DuplicateLabelError, Label, Store, UnknownPairError, database_url_for
+from db.store import DuplicateLabelError, Label, LabelRecord, Lease, Store, UnknownPairError, database_url_for
 
 __all__ = [
     "PREFERENCES",
     "DuplicateLabelError",
     "Label",
+    "LabelRecord",
+    "Lease",
     "Segment",
     "Store",
     "UnknownPairError",

@@ -1,0 +1,49 @@
+"""GET /api/pairs/next: the next pair of segments for an annotator to compare."""
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response, status
+
+from app.api.deps import NowDep, SettingsDep, StoreDep
+from app.api.schemas import AnnotatorName, ClipRef, ErrorOut, NextPairOut
+
+router = APIRouter(prefix="/api/pairs", tags=["pairs"])
+
+
+def clip_ref(segment_id: int) -> ClipRef:
+    return ClipRef(segment_id=segment_id, clip_url=f"/api/clips/{segment_id}.mp4")
+
+
+@router.get(
+    "/next",
+    summary="Lease the next pair to label",
+    response_model=NextPairOut,
+    responses={
+        status.HTTP_204_NO_CONTENT: {"description": "no pair is ready for this annotator now; ask again later"},
+        status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"},
+    },
+)
+def next_pair(
+    store: StoreDep,
+    settings: SettingsDep,
+    now: NowDep,
+    annotator: Annotated[AnnotatorName, Query(description="who will label; 1 to 128 characters")],
+) -> NextPairOut | Response:
+    """The pair this annotator should label next, leased to them for `lease_seconds` (default 60).
+
+    Order: the pair they already hold (a reload shows the same pair), else the oldest pair nobody
+    labelled, else the oldest pair others labelled but they did not. A pair they labelled never
+    comes back. A pair leased to another annotator is not handed out until the lease expires,
+    even when nothing else is left (then 204), so two people never label one pair at once by
+    accident. Answer with `POST /api/labels`; the label's `shown_at` is this first showing.
+    """
+    lease = store.next_pair(annotator, now=now, lease_seconds=settings.lease_seconds)
+    if lease is None:
+        return Response(status_code=status.HTTP_204_NO_CONTENT)
+    return NextPairOut(
+        pair_id=lease.pair_id,
+        left=clip_ref(lease.segment_1_id),
+        right=clip_ref(lease.segment_2_id),
+        shown_at=lease.shown_at,
+        leased_until=lease.leased_until,
+    )

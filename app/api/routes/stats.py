@@ -1,0 +1,26 @@
+"""GET /api/stats: how far labelling and training have come."""
+
+from fastapi import APIRouter
+
+from app.api.deps import NowDep, SettingsDep, StoreDep
+from app.api.schemas import StatsOut
+from app.status import read_status
+
+router = APIRouter(prefix="/api/stats", tags=["stats"])
+
+
+@router.get("", summary="Store counts and training figures")
+def stats(store: StoreDep, settings: SettingsDep, now: NowDep) -> StatsOut:
+    """Counts from the store, and the training figures of the trainer's `run_dir/status.json`
+    (zeros until the trainer writes one)."""
+    figures = read_status(settings.run_dir)
+    return StatsOut(
+        **store.counts(),
+        **store.queue_counts(now),
+        env_steps=figures["env_steps"],
+        episodes=figures["episodes"],
+        sac_updates=figures["sac_updates"],
+        dpo_updates=figures["dpo_updates"],
+        success_rate=figures["success_rate"],
+        status_updated_at=figures["updated_at"],
+    )

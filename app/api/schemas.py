@@ -1,0 +1,105 @@
+"""Request and response models of the API; their fields and descriptions make up the OpenAPI page."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+from db import PREFERENCES
+
+MAX_ID = 2**63 - 1  # largest id SQLite (and BIGINT) can hold; larger ones would overflow the driver
+ANNOTATOR_MAX_LENGTH = 128  # the labels table's annotator column
+
+AnnotatorName = Annotated[
+    str,
+    StringConstraints(strip_whitespace=True, min_length=1, max_length=ANNOTATOR_MAX_LENGTH, pattern=r"^[^\x00-\x1f\x7f]+$"),
+]
+RowId = Annotated[int, Field(strict=True, ge=1, le=MAX_ID)]
+
+
+class ErrorOut(BaseModel):
+    detail: str = Field(description="what is wrong with the request and how to fix it")
+
+
+class HealthOut(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ClipRef(BaseModel):
+    segment_id: int
+    clip_url: str = Field(description="where the segment's clip is served, /api/clips/<segment_id>.mp4")
+
+
+class NextPairOut(BaseModel):
+    pair_id: int
+    left: ClipRef = Field(description="segment 1 of the pair; answer 'left' to prefer it")
+    right: ClipRef = Field(description="segment 2 of the pair; answer 'right' to prefer it")
+    shown_at: dt.datetime = Field(description="when this pair was first shown to this annotator (UTC)")
+    leased_until: dt.datetime = Field(description="other annotators do not get this pair before then (UTC)")
+
+
+class LabelIn(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"pair_id": 1, "annotator": "alice", "preference": "left"}]},
+    )
+
+    pair_id: RowId = Field(description="the pair_id from GET /api/pairs/next")
+    annotator: AnnotatorName = Field(description="who answers; the same name as in GET /api/pairs/next")
+    preference: Literal["left", "right", "equal", "skip"] = Field(
+        description="left or right: that segment made better progress; equal: no difference; skip: can't tell"
+    )
+
+
+assert tuple(LabelIn.model_fields["preference"].annotation.__args__) == PREFERENCES  # one list of answers
+
+
+class LabelCreated(BaseModel):
+    label_id: int
+
+
+class SegmentOut(BaseModel):
+    segment_id: int
+    env: str
+    episode: int
+    start_step: int
+    num_steps: int = Field(description="L, the higher-level steps in the segment")
+    desired_goal: list[float | None] = Field(description="g*, shape (G,); null marks a non-finite value")
+    subgoals: list[list[float | None]] = Field(description="g_t proposed at each step, shape (L, G)")
+    achieved_start: list[list[float | None]] = Field(description="achieved goal when each step began, shape (L, G)")
+    achieved_end: list[list[float | None]] = Field(description="achieved goal when each step ended, shape (L, G)")
+    achieved: list[list[list[float | None]]] = Field(
+        description="achieved goal at each of the k + 1 low-level instants of each step, shape (L, k + 1, G)"
+    )
+    step_rewards: list[float | None] = Field(description="the teacher's progress measure per step, shape (L,)")
+    task_return: float | None = Field(description="sum of step_rewards; higher is better")
+
+
+class StatsOut(BaseModel):
+    segments: int = Field(description="segments in the store")
+    pairs: int = Field(description="pairs in the store")
+    pairs_ready: int = Field(description="pairs nobody has labelled yet")
+    pairs_leased: int = Field(description="pairs on an annotator's screen right now (unexpired lease)")
+    labels: int = Field(description="labels in the store, all annotators")
+    env_steps: int = Field(description="from the trainer's status.json (0 until it writes one)")
+    episodes: int
+    sac_updates: int
+    dpo_updates: int
+    success_rate: float
+    status_updated_at: str | None = Field(description="when the trainer last wrote status.json (ISO 8601)")
+
+
+class LabelRecordOut(BaseModel):
+    """One line of GET /api/labels/export."""
+
+    label_id: int
+    pair_id: int
+    annotator: str
+    preference: Literal["left", "right", "equal", "skip"]
+    p_left: float | None = Field(description="P(left preferred): 1, 0, 0.5, or null for skip")
+    shown_at: dt.datetime | None
+    answered_at: dt.datetime
+    segment_1_id: int = Field(description="the left segment")
+    segment_2_id: int = Field(description="the right segment")

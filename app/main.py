@@ -1,0 +1,91 @@
+"""The labelling web app: ``create_app(settings)`` builds the FastAPI application of one run.
+
+    uvicorn --factory app.main:app_from_env     # settings from DIPPER_* variables (see app/settings.py)
+
+The app holds one ``Store`` (closed when the app shuts down); endpoints are plain ``def`` functions,
+run in FastAPI's thread pool, because the store is synchronous SQLAlchemy.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
+
+from fastapi import FastAPI
+
+from app.api.errors import BodySizeLimit, install_error_handlers
+from app.api.routes import clips, health, labels, pairs, segments, stats
+from app.settings import Settings, SettingsError
+from db import Store
+from db.models import utcnow
+
+log = logging.getLogger("dipper.app")
+
+DESCRIPTION = """\
+Human-preference labelling for DIPPER. An annotator asks for a pair of higher-level segments
+(`GET /api/pairs/next?annotator=NAME`), watches both clips, and answers which one made better
+progress toward the desired goal (`POST /api/labels`): `left` (segment 1), `right` (segment 2),
+`equal` or `skip`. The trainer reads the labels from the same store.
+
+Every error is JSON `{"detail": "..."}` saying what is wrong and how to fix it.
+"""
+
+TAGS = [
+    {"name": "health", "description": "is the server up"},
+    {"name": "pairs", "description": "pairs handed out to annotators, with leases"},
+    {"name": "labels", "description": "answers, and their export (admin token)"},
+    {"name": "segments", "description": "what a segment holds"},
+    {"name": "clips", "description": "rendered clips of segments"},
+    {"name": "stats", "description": "labelling and training progress"},
+]
+
+
+def _version() -> str:
+    try:
+        return version("dipper")
+    except PackageNotFoundError:
+        return "0.0.0"
+
+
+def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) -> FastAPI:
+    """The app of one run; ``clock`` (UTC-aware) is when "now" is, for leases and ``answered_at``."""
+    if not settings.run_dir.is_dir():
+        raise SettingsError(
+            f"run folder {settings.run_dir} does not exist; train into it first (`dipper train --run-dir "
+            f"{settings.run_dir}`) or set DIPPER_RUN_DIR to an existing run folder"
+        )
+    store = Store(settings.database_url)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        try:
+            yield
+        finally:
+            store.close()
+
+    app = FastAPI(
+        title="dipper labelling API",
+        description=DESCRIPTION,
+        version=_version(),
+        openapi_tags=TAGS,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.store = store
+    app.state.clock = clock
+    install_error_handlers(app)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    for module in (health, pairs, labels, segments, clips, stats):
+        app.include_router(module.router)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """``create_app`` with ``Settings.from_env()``; logs a generated admin token once."""
+    settings = Settings.from_env()
+    if settings.admin_token_generated:
+        log.warning("admin token for GET /api/labels/export: %s", settings.admin_token)
+    return create_app(settings)

@@ -1,0 +1,96 @@
+"""Settings of the labelling web app, read from the environment.
+
+| variable | default | meaning |
+| --- | --- | --- |
+| ``DIPPER_RUN_DIR`` | ``runs/maze__dipper__0`` | the run folder served (its store, ``status.json``, ``clips/``) |
+| ``DIPPER_DATABASE_URL`` | SQLite ``run_dir/dipper.db`` | any SQLAlchemy URL of the store |
+| ``DIPPER_ADMIN_TOKEN`` | generated at start | bearer token of ``GET /api/labels/export`` |
+| ``DIPPER_LEASE_SECONDS`` | 60 | how long a pair handed to an annotator is kept from the others |
+| ``DIPPER_MAX_BODY_BYTES`` | 16384 | largest request body accepted (413 above it) |
+| ``DIPPER_CLIP_DIR`` | ``run_dir/clips`` | folder of rendered clips, ``<segment_id>.mp4`` |
+
+When ``DIPPER_ADMIN_TOKEN`` is unset a token is generated with ``secrets.token_urlsafe`` and
+``admin_token_generated`` is true, so ``dipper serve`` can print it once at start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import secrets
+from collections.abc import Mapping
+from pathlib import Path
+
+from db.store import DATABASE_FILE
+
+DEFAULT_RUN_DIR = "runs/maze__dipper__0"  # the Makefile's RUN_DIR
+DEFAULT_LEASE_SECONDS = 60.0
+DEFAULT_MAX_BODY_BYTES = 16 * 1024
+MAX_LEASE_SECONDS = 24 * 3600.0
+
+
+class SettingsError(ValueError):
+    """A bad setting; the message names the variable and how to fix it."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    run_dir: Path
+    database_url: str
+    admin_token: str = dataclasses.field(repr=False)
+    admin_token_generated: bool = False
+    lease_seconds: float = DEFAULT_LEASE_SECONDS
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
+    clip_dir: Path | None = None  # None: run_dir / "clips"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "run_dir", Path(self.run_dir))
+        object.__setattr__(self, "clip_dir", Path(self.clip_dir) if self.clip_dir is not None else self.run_dir / "clips")
+        if not self.admin_token:
+            raise SettingsError("the admin token is empty; set DIPPER_ADMIN_TOKEN to a long random string or unset it")
+        if not 0 < self.lease_seconds <= MAX_LEASE_SECONDS:
+            raise SettingsError(
+                f"DIPPER_LEASE_SECONDS must be > 0 and at most {MAX_LEASE_SECONDS:.0f}; got {self.lease_seconds}"
+            )
+        if self.max_body_bytes <= 0:
+            raise SettingsError(f"DIPPER_MAX_BODY_BYTES must be a positive number of bytes; got {self.max_body_bytes}")
+
+    @classmethod
+    def for_run(cls, run_dir: str | os.PathLike, **overrides) -> "Settings":
+        """Settings for ``run_dir`` with the defaults (SQLite store in it, generated admin token)."""
+        run_dir = Path(run_dir)
+        overrides.setdefault("database_url", f"sqlite:///{run_dir.resolve() / DATABASE_FILE}")
+        if "admin_token" not in overrides:
+            overrides.update(admin_token=secrets.token_urlsafe(32), admin_token_generated=True)
+        return cls(run_dir=run_dir, **overrides)
+
+    @classmethod
+    def from_env(cls, run_dir: str | os.PathLike | None = None, environ: Mapping[str, str] | None = None) -> "Settings":
+        """Settings from ``environ`` (default ``os.environ``); an explicit ``run_dir`` wins over ``DIPPER_RUN_DIR``."""
+        env = os.environ if environ is None else environ
+        folder = Path(run_dir if run_dir is not None else env.get("DIPPER_RUN_DIR") or DEFAULT_RUN_DIR)
+        overrides: dict = {
+            "lease_seconds": _number(env, "DIPPER_LEASE_SECONDS", float, DEFAULT_LEASE_SECONDS),
+            "max_body_bytes": _number(env, "DIPPER_MAX_BODY_BYTES", int, DEFAULT_MAX_BODY_BYTES),
+        }
+        if env.get("DIPPER_DATABASE_URL"):
+            overrides["database_url"] = env["DIPPER_DATABASE_URL"]
+        if "DIPPER_ADMIN_TOKEN" in env:
+            overrides["admin_token"] = env["DIPPER_ADMIN_TOKEN"]
+        if env.get("DIPPER_CLIP_DIR"):
+            overrides["clip_dir"] = Path(env["DIPPER_CLIP_DIR"])
+        return cls.for_run(folder, **overrides)
+
+
+def _number(env: Mapping[str, str], name: str, kind: type, default: float) -> float:
+    text = env.get(name, "").strip()
+    if not text:
+        return default
+    try:
+        return kind(text)
+    except ValueError:
+        raise SettingsError(f"{name}={text!r} is not {'an integer' if kind is int else 'a number'}; "
+                            f"unset it for the default {default:g}") from None
+
+
+__all__ = ["DEFAULT_LEASE_SECONDS", "DEFAULT_MAX_BODY_BYTES", "Settings", "SettingsError"]

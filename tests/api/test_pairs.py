@@ -1,0 +1,155 @@
+"""GET /api/pairs/next: oldest first, leased per annotator, never a pair the annotator labelled."""
+
+import datetime as dt
+import threading
+
+import pytest
+
+from db import Store
+
+NEXT = "/api/pairs/next"
+
+
+def next_pair(client, annotator):
+    return client.get(NEXT, params={"annotator": annotator})
+
+
+def label(client, pair_id, annotator, preference="left"):
+    response = client.post("/api/labels", json={"pair_id": pair_id, "annotator": annotator, "preference": preference})
+    assert response.status_code == 201, response.text
+    return response.json()["label_id"]
+
+
+def test_next_pair_is_the_oldest_with_clip_urls(client, seed, clock):
+    segment_ids, pair_ids = seed(3)
+    response = next_pair(client, "alice")
+    assert response.status_code == 200
+    body = response.json()
+    assert body["pair_id"] == pair_ids[0]
+    assert body["left"] == {"segment_id": segment_ids[0], "clip_url": f"/api/clips/{segment_ids[0]}.mp4"}
+    assert body["right"] == {"segment_id": segment_ids[1], "clip_url": f"/api/clips/{segment_ids[1]}.mp4"}
+    assert dt.datetime.fromisoformat(body["shown_at"]) == clock.now
+    assert dt.datetime.fromisoformat(body["leased_until"]) == clock.now + dt.timedelta(seconds=60)
+
+
+def test_no_pairs_is_204_with_no_body(client):
+    response = next_pair(client, "alice")
+    assert response.status_code == 204 and response.content == b""
+
+
+def test_two_annotators_get_different_pairs(client, seed):
+    _, pair_ids = seed(2)
+    assert next_pair(client, "alice").json()["pair_id"] == pair_ids[0]
+    assert next_pair(client, "bob").json()["pair_id"] == pair_ids[1]
+    assert next_pair(client, "carol").status_code == 204  # both leased: nobody else gets them meanwhile
+
+
+def test_asking_again_shows_the_same_pair_and_renews_the_lease(client, seed, clock, db_rows):
+    _, pair_ids = seed(2)
+    first = next_pair(client, "alice").json()
+    clock.advance(30)
+    again = next_pair(client, "alice").json()
+    assert again["pair_id"] == first["pair_id"] == pair_ids[0]
+    assert again["shown_at"] == first["shown_at"]  # still the first showing
+    assert dt.datetime.fromisoformat(again["leased_until"]) == clock.now + dt.timedelta(seconds=60)
+    assert len(db_rows()["pair_leases"]) == 1
+    clock.advance(59)  # 89 s after the first showing: the renewed lease still holds
+    assert next_pair(client, "bob").json()["pair_id"] == pair_ids[1]
+
+
+def test_an_annotator_never_gets_a_pair_they_labelled(client, seed):
+    _, pair_ids = seed(3)
+    seen = []
+    for _ in range(3):
+        pair_id = next_pair(client, "alice").json()["pair_id"]
+        seen.append(pair_id)
+        label(client, pair_id, "alice")
+    assert seen == pair_ids
+    assert next_pair(client, "alice").status_code == 204
+    # bob has labelled nothing: he gets the same pairs, oldest first
+    assert next_pair(client, "bob").json()["pair_id"] == pair_ids[0]
+
+
+def test_unlabelled_pairs_come_before_pairs_others_labelled(client, seed, store):
+    _, pair_ids = seed(3)
+    store.add_label(pair_ids[0], "scripted-teacher", "left")
+    store.add_label(pair_ids[2], "scripted-teacher", "right")
+    order = []
+    for _ in range(3):
+        pair_id = next_pair(client, "alice").json()["pair_id"]
+        order.append(pair_id)
+        label(client, pair_id, "alice", "equal")
+    assert order == [pair_ids[1], pair_ids[0], pair_ids[2]]
+    assert next_pair(client, "alice").status_code == 204
+
+
+def test_an_expired_lease_hands_the_pair_out_again(client, seed, clock, store):
+    _, (pair_id,) = seed(1)
+    shown = next_pair(client, "alice").json()
+    assert next_pair(client, "bob").status_code == 204
+    clock.advance(59)
+    assert next_pair(client, "bob").status_code == 204
+    clock.advance(2)  # alice's lease has run out
+    handed = next_pair(client, "bob").json()
+    assert handed["pair_id"] == pair_id and handed["shown_at"] != shown["shown_at"]
+    assert next_pair(client, "alice").status_code == 204  # now bob holds it
+    # alice may still answer the pair she was shown; her label keeps her own shown_at
+    label(client, pair_id, "alice", "right")
+    label(client, pair_id, "bob", "left")
+    times = {record.annotator: record.shown_at for record in store.label_records()}
+    assert times == {"alice": dt.datetime.fromisoformat(shown["shown_at"]),
+                     "bob": dt.datetime.fromisoformat(handed["shown_at"])}
+
+
+def test_a_lapsed_annotator_is_shown_the_pair_afresh(client, seed, clock):
+    _, (pair_id,) = seed(1)
+    first = next_pair(client, "alice").json()
+    clock.advance(120)
+    again = next_pair(client, "alice").json()
+    assert again["pair_id"] == pair_id
+    assert dt.datetime.fromisoformat(again["shown_at"]) == clock.now != dt.datetime.fromisoformat(first["shown_at"])
+
+
+def test_annotator_names_are_trimmed(client, seed):
+    _, pair_ids = seed(2)
+    assert next_pair(client, "  alice ").json()["pair_id"] == pair_ids[0]
+    assert next_pair(client, "alice").json()["pair_id"] == pair_ids[0]  # the same annotator
+
+
+@pytest.mark.parametrize("query, message", [
+    ({}, "'annotator' is required"),
+    ({"annotator": ""}, "must not be empty"),
+    ({"annotator": "   "}, "must not be empty"),
+    ({"annotator": "x" * 129}, "at most 128 characters"),
+    ({"annotator": "bad\nname"}, "control characters"),
+])
+def test_bad_annotator_is_422_and_leases_nothing(client, seed, db_rows, query, message):
+    seed(1)
+    before = db_rows()
+    response = client.get(NEXT, params=query)
+    assert response.status_code == 422
+    assert message in response.json()["detail"] and "annotator=alice" in response.json()["detail"]
+    assert db_rows() == before
+
+
+@pytest.mark.parametrize("shared_store", [True, False], ids=["one-store", "store-per-annotator"])
+def test_concurrent_annotators_never_share_a_pair(tmp_path, seed, clock, shared_store):
+    """Threads of one app, or separate stores (as separate server processes have), racing for pairs."""
+    _, pair_ids = seed(8)
+    stores = [Store.for_run(tmp_path)] * 8 if shared_store else [Store.for_run(tmp_path) for _ in range(8)]
+    results: dict[str, int | None] = {}
+    barrier = threading.Barrier(8)
+
+    def ask(index: int) -> None:
+        barrier.wait()
+        lease = stores[index].next_pair(f"annotator-{index}", now=clock.now, lease_seconds=60)
+        results[f"annotator-{index}"] = None if lease is None else lease.pair_id
+
+    threads = [threading.Thread(target=ask, args=(i,)) for i in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    for store in set(stores):
+        store.close()
+    assert sorted(results.values()) == pair_ids
