@@ -10,6 +10,7 @@ from typing import Annotated
 import tyro
 
 from trainer.config import ConfigError, TrainConfig
+from trainer.teacher import TeacherConfig
 
 EXIT_USAGE = 2
 
@@ -50,21 +51,143 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
                       "labels": trainer.store.counts()["labels"], "seed": seed, **result}))
 
 
-def _not_built(name: str, issue: str):
-    def command() -> None:
-        raise ConfigError(f"`dipper {name}` is not built yet ({issue}); use `dipper train` and `dipper eval` for now")
+SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
 
-    command.__doc__ = f"Not built yet: {issue}."
-    return command
+
+def _train_in_background(config: TrainConfig) -> None:
+    """The trainer's own process (a core of its own, so the web app stays responsive)."""
+    from trainer.train import train as run_training
+
+    run_training(config, progress=False)
+
+
+def _check_port_free(host: str, port: int, flag: str) -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); pick another with {flag}") from None
+
+
+def serve(
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")] = SERVE_DEFAULTS,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    viser_port: int = 8080,
+) -> None:
+    """Start the trainer, the labelling web app and print the page's address.
+
+    The trainer runs in its own process: the SAC primitive trains whether or not labels come, new
+    pairs go to the store, and labels given on the page feed the DPO update. Rerunning on the same
+    --run-dir resumes from its checkpoint with every label.
+
+    Args:
+        config: the training run (as `dipper train`; labels come from people, so --teacher none).
+        host: address to bind (127.0.0.1: this machine only).
+        port: port of the labelling page and the REST API.
+        viser_port: port of the 3-D research view (issue 4; not started yet).
+    """
+    import multiprocessing
+
+    import uvicorn
+
+    from app.main import create_app
+    from app.settings import Settings, SettingsError
+    from trainer.train import prepare_run_dir
+
+    config.validate()
+    run_dir, _ = prepare_run_dir(config)  # a bad folder fails here, before anything starts
+    config.run_dir = str(run_dir)
+    _check_port_free(host, port, "--port")
+    try:
+        settings = Settings.from_env(run_dir=run_dir)
+    except SettingsError as exc:
+        raise ConfigError(str(exc)) from None
+    trainer = multiprocessing.get_context("spawn").Process(target=_train_in_background, args=(config,), daemon=True)
+    trainer.start()
+    page = f"http://{host}:{port}/"
+    print(f"dipper: labelling page {page}   API docs {page}docs   run folder {run_dir}", flush=True)
+    if settings.admin_token_generated:
+        print(f"dipper: admin token for GET /api/labels/export: {settings.admin_token}", flush=True)
+    print(f"dipper: the 3-D view (viser, port {viser_port}) is not built yet (issue 4)", flush=True)
+    try:
+        uvicorn.run(create_app(settings), host=host, port=port, log_level="warning")
+    finally:
+        trainer.terminate()
+        trainer.join(timeout=10)
+
+
+def label(
+    url: str,
+    annotator: str,
+    max_labels: int | None = None,
+    idle_timeout: float = 30.0,
+    teacher: TeacherConfig = TeacherConfig(),
+    seed: int = 0,
+) -> None:
+    """Label pairs over HTTP as a scripted person would, through the REST API only.
+
+    Args:
+        url: address of a running `dipper serve`, e.g. http://127.0.0.1:8000
+        annotator: the name the labels are stored under.
+        max_labels: stop after this many labels (default: until no pair comes for --idle-timeout).
+        idle_timeout: seconds to wait for a new pair before stopping.
+        teacher: the B-Pref teacher model the answers follow.
+        seed: seed of the teacher's random choices.
+    """
+    from app.labeller import LabellerError, label_over_http
+    from trainer.teacher import ScriptedTeacher
+
+    if max_labels is not None and max_labels <= 0:
+        raise ConfigError(f"--max-labels must be > 0; got {max_labels}")
+    try:
+        teacher_model = ScriptedTeacher(teacher, seed=seed)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        given = label_over_http(url, annotator, teacher_model, max_labels, idle_timeout)
+    except LabellerError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:  # httpx.ConnectError and friends
+        raise ConfigError(f"cannot reach {url} ({exc}); start `dipper serve` or fix --url") from None
+    print(json.dumps({"annotator": annotator, "labels": given}))
+
+
+def export(run_dir: str, out: str | None = None) -> None:
+    """Write every label of a run's store as JSON lines (to --out, or standard output).
+
+    Args:
+        run_dir: run folder whose store to read (or DIPPER_DATABASE_URL).
+        out: file to write; standard output if not given.
+    """
+    from db import Store
+
+    folder = Path(run_dir)
+    if not folder.is_dir():
+        raise ConfigError(f"run folder {folder} does not exist; pass the --run-dir of a `dipper train` or `dipper serve`")
+    store = Store.for_run(folder)
+    lines = [json.dumps({
+        "label_id": r.id, "pair_id": r.pair_id, "annotator": r.annotator, "preference": r.preference,
+        "p_left": r.p_left, "segment_1_id": r.segment_1_id, "segment_2_id": r.segment_2_id,
+        "shown_at": r.shown_at.isoformat() if r.shown_at else None, "answered_at": r.answered_at.isoformat(),
+    }) for r in store.label_records()]
+    text = "".join(line + "\n" for line in lines)
+    if out is None:
+        sys.stdout.write(text)
+    else:
+        Path(out).write_text(text)
 
 
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "train": train,
         "eval": eval,
-        "serve": _not_built("serve", "the labelling web app, issue 3"),
-        "label": _not_built("label", "the HTTP scripted labeller, issue 3"),
-        "export": _not_built("export", "label export, issue 3"),
+        "serve": serve,
+        "label": label,
+        "export": export,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="dipper")

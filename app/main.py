@@ -17,7 +17,8 @@ from importlib.metadata import PackageNotFoundError, version
 from fastapi import FastAPI
 
 from app.api.errors import BodySizeLimit, install_error_handlers
-from app.api.routes import clips, health, labels, pairs, segments, stats
+from app.api.routes import annotators, clips, events, health, labels, legend, pairs, segments, stats
+from app.frontend import mount_frontend
 from app.settings import Settings, SettingsError
 from db import Store
 from db.models import utcnow
@@ -78,8 +79,9 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
     app.state.clock = clock
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, pairs, labels, segments, clips, stats):
+    for module in (health, pairs, labels, segments, clips, stats, annotators, legend, events):
         app.include_router(module.router)
+    mount_frontend(app)  # the labelling page at / and /static/
     return app
 
 

@@ -6,12 +6,11 @@ Public surface: ``Store`` (all reads and writes, and the web app's leases: ``nex
 """
 
 from db.schemas import PREFERENCES, Segment, preference_probability
-from db.store import DuplicateLabelError, Label, LabelRecord, Lease, Store, UnknownPairError, database_url_for
+from db.store import DuplicateLabelError, LabelRecord, Lease, Store, UnknownPairError, database_url_for
 
 __all__ = [
     "PREFERENCES",
     "DuplicateLabelError",
-    "Label",
     "LabelRecord",
     "Lease",
     "Segment",

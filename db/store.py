@@ -36,17 +36,6 @@ class DuplicateLabelError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class Label:
-    id: int
-    pair_id: int
-    annotator: str
-    preference: str
-    p_left: float | None
-    segment_1_id: int
-    segment_2_id: int
-
-
-@dataclasses.dataclass(frozen=True)
 class LabelRecord:
     """One stored label with everything the export needs (times are timezone-aware UTC)."""
 
@@ -287,28 +276,6 @@ class Store:
                 ) or 0,
             }
 
-    def labels_after(self, label_id: int = 0) -> list[Label]:
-        """Every label with id > ``label_id``, oldest first, with the pair's two segment ids."""
-        query = (
-            select(LabelRow, PairRow)
-            .join(PairRow, LabelRow.pair_id == PairRow.id)
-            .where(LabelRow.id > label_id)
-            .order_by(LabelRow.id)
-        )
-        with self._sessions() as session:
-            return [
-                Label(
-                    id=label.id,
-                    pair_id=label.pair_id,
-                    annotator=label.annotator,
-                    preference=label.preference,
-                    p_left=label.p_left,
-                    segment_1_id=pair.segment_1_id,
-                    segment_2_id=pair.segment_2_id,
-                )
-                for label, pair in session.execute(query)
-            ]
-
     def label_records(self, after: int = 0, limit: int | None = None) -> list[LabelRecord]:
         """Labels with id > ``after``, oldest first, at most ``limit``, with times and segment ids."""
         query = (
@@ -334,6 +301,11 @@ class Store:
                 for label, pair in session.execute(query)
             ]
 
+    def label_count(self, annotator: str) -> int:
+        """How many labels ``annotator`` has given."""
+        with self._sessions() as session:
+            return session.scalar(select(func.count()).select_from(LabelRow).where(LabelRow.annotator == annotator)) or 0
+
     def counts(self) -> dict[str, int]:
         with self._sessions() as session:
             return {
@@ -346,7 +318,6 @@ class Store:
 __all__ = [
     "DATABASE_FILE",
     "DuplicateLabelError",
-    "Label",
     "LabelRecord",
     "Lease",
     "Store",

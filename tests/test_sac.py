@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.sac import EnsembleMLP, GoalSAC, HERBuffer, Normalizer, SACConfig, Transition
+from trainer.sac import EnsembleMLP, GoalSAC, HERBuffer, Normalizer, SACConfig, Transition, ensemble_min
 
 torch.set_num_threads(1)
 
@@ -149,6 +149,26 @@ def test_ensemble_mlp_equals_independent_mlps_in_value_and_gradient() -> None:
         for w, w_ref in zip(net.weights, weights):
             torch.testing.assert_close(w.grad[i], w_ref.grad)
     torch.testing.assert_close(a.grad, a_ref.grad)
+
+
+@pytest.mark.parametrize("x_needs_grad", [False, True])
+def test_ensemble_min_matches_autograd_through_both_critics(x_needs_grad: bool) -> None:
+    """The argmin-only backward of min_i Q_i(x, a) equals autograd's dense backward."""
+    net = EnsembleMLP(2, 5 + 2, hidden=16, layers=3, out_dim=1, generator=torch.Generator().manual_seed(1))
+    x = torch.randn(64, 5, requires_grad=x_needs_grad)
+    a = torch.randn(64, 2, requires_grad=True)
+    weight = torch.randn(64)
+    (ensemble_min(net, x, a) * weight).sum().backward()
+    assert all(p.grad is None for p in net.parameters())
+
+    x_ref = x.detach().clone().requires_grad_(x_needs_grad)
+    a_ref = a.detach().clone().requires_grad_(True)
+    q_ref = net(x_ref, a_ref).amin(dim=0).squeeze(-1)
+    (q_ref * weight).sum().backward()
+    torch.testing.assert_close(ensemble_min(net, x, a), q_ref)
+    torch.testing.assert_close(a.grad, a_ref.grad)
+    if x_needs_grad:
+        torch.testing.assert_close(x.grad, x_ref.grad)
 
 
 # ----- a tiny goal-reaching task -------------------------------------------------------------------

@@ -40,12 +40,12 @@ def test_segments_pairs_and_labels_round_trip(tmp_path):
     first = store.add_label(pair_ids[0], "ann", "left")
     store.add_label(pair_ids[1], "ann", "equal")
     store.add_label(pair_ids[1], "bob", "skip")
-    labels = store.labels_after(0)
+    labels = store.label_records(0)
     assert [(l.pair_id, l.annotator, l.p_left) for l in labels] == [
         (pair_ids[0], "ann", 1.0), (pair_ids[1], "ann", 0.5), (pair_ids[1], "bob", None)
     ]
     assert labels[0].segment_1_id == ids[0] and labels[0].segment_2_id == ids[1]
-    assert [l.id for l in store.labels_after(first)] == [labels[1].id, labels[2].id]
+    assert [l.id for l in store.label_records(first)] == [labels[1].id, labels[2].id]
     assert store.counts() == {"segments": 4, "pairs": 2, "labels": 3}
     store.close()
 
@@ -67,5 +67,5 @@ def test_bad_labels_change_nothing(tmp_path):
         store.add_label(pair + 100, "ann", "left")
     with pytest.raises(ValueError, match="unknown preference"):
         store.add_label(pair, "bob", "better")
-    labels = store.labels_after(0)
+    labels = store.label_records(0)
     assert len(labels) == 1 and labels[0].preference == "right" and labels[0].p_left == 0.0

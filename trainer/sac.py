@@ -239,15 +239,61 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         """Inputs (B, d_1), ..., (B, d_k) with sum d_i = in_dim, concatenated -> (n, B, out_dim)."""
-        x = torch.cat(inputs, dim=-1) if len(inputs) > 1 else inputs[0]
+        return self.hidden_and_output(torch.cat(inputs, dim=-1) if len(inputs) > 1 else inputs[0])[1]
+
+    def hidden_and_output(self, x: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Post-ReLU activations of each hidden layer, (n, B, hidden), and the output for (B, in_dim) x."""
         h = x.expand(self.n, *x.shape)
+        hidden = []
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             if i > 0:
                 # ReLU in place: baddbmm's backward needs only its inputs, so overwriting its
                 # output is safe and saves one (n, B, hidden) tensor and memory pass per layer.
                 h = h.relu_()
+                hidden.append(h)
             h = torch.baddbmm(b, h, w)
-        return h
+        return hidden, h
+
+
+class _EnsembleMin(torch.autograd.Function):
+    """min_i Q_i(x, a) over an ``EnsembleMLP``; differentiable w.r.t. x and a, weights held constant.
+
+    The gradient of a minimum flows through one member per sample (the argmin; ties, a measure-zero
+    event, go to the first), so the backward sends each row through that member only: half the
+    matmuls of autograd's dense backward through both critics, and no weight gradients.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, a: torch.Tensor, net: EnsembleMLP) -> torch.Tensor:
+        hidden, out = net.hidden_and_output(torch.cat([x, a], dim=-1))
+        q, member = out.squeeze(-1).min(dim=0)
+        # Detached weights share the version counter, so an optimiser step before backward raises.
+        ctx.save_for_backward(member, *hidden, *(w.detach() for w in net.weights))
+        ctx.x_dim = x.shape[-1]
+        return q
+
+    @staticmethod
+    def backward(ctx: Any, grad_q: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
+        member, *saved = ctx.saved_tensors
+        hidden, weights = saved[: len(saved) // 2], saved[len(saved) // 2 :]
+        need_x, need_a = ctx.needs_input_grad[:2]
+        first = 0 if need_x else ctx.x_dim  # first input column whose gradient is needed
+        grad_in = grad_q.new_zeros(len(grad_q), weights[0].shape[1] - first)
+        for i in range(len(weights[0])):
+            rows = (member == i).nonzero().squeeze(1)
+            g = grad_q[rows, None] @ weights[-1][i].T  # dq / d(last hidden activation)
+            for k in reversed(range(len(hidden))):
+                w = weights[k][i] if k > 0 else weights[0][i, first:]
+                g = (g * (hidden[k][i, rows] > 0)) @ w.T  # back through ReLU k, then layer k
+            grad_in[rows] = g
+        grad_x = grad_in[:, : ctx.x_dim] if need_x else None
+        grad_a = grad_in[:, ctx.x_dim - first :] if need_a else None
+        return grad_x, grad_a, None
+
+
+def ensemble_min(net: EnsembleMLP, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """(B,) min over the members of net(x, a); gradients reach x and a, never net's weights."""
+    return _EnsembleMin.apply(x, a, net)
 
 
 @contextlib.contextmanager
@@ -367,9 +413,8 @@ class GoalSAC:
         """
         single = np.ndim(goal) == 1
         x = self._inputs(obs, goal).reshape(-1, self.obs_dim + self.goal_dim)
-        with frozen(self.actor, self.critic):
-            action = torch.tanh(self._policy(x)[0])
-            q = self.critic(x, action).amin(dim=0).squeeze(-1)
+        with frozen(self.actor):
+            q = ensemble_min(self.critic, x, torch.tanh(self._policy(x)[0]))
         return q[0] if single else q
 
     # ----- learning -------------------------------------------------------------------------------
@@ -385,7 +430,7 @@ class GoalSAC:
         # clipped to the return range [-1/(1-gamma), 0] of the sparse -1/0 reward.
         with torch.no_grad():
             next_action, next_log_prob = self._sample(x_next)
-            next_q = self.critic_target(x_next, next_action).amin(dim=0).squeeze(-1)
+            next_q = ensemble_min(self.critic_target, x_next, next_action)
             target = (reward + c.gamma * (next_q - c.alpha * next_log_prob)).clamp(-1.0 / (1.0 - c.gamma), 0.0)
         q = self.critic(x, action).squeeze(-1)
         critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()  # sum of both critics' MSE / 2, as SB3
@@ -394,10 +439,9 @@ class GoalSAC:
         self.critic_optimizer.step()
 
         # Actor: minimise E[alpha log pi(a|s) - min_i Q_i(s, a)], a ~ pi reparameterised. The
-        # critics are frozen so the backward computes no critic weight gradients.
+        # gradient reaches the actor through dQ/da only; no critic weight gradients are computed.
         pi_action, log_prob = self._sample(x)
-        with frozen(self.critic):
-            q_pi = self.critic(x, pi_action).amin(dim=0).squeeze(-1)
+        q_pi = ensemble_min(self.critic, x, pi_action)
         actor_loss = (c.alpha * log_prob - q_pi).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()

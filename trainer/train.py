@@ -26,6 +26,7 @@ from trainer.higher import SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
+from trainer.status import write_status
 from trainer.teacher import ScriptedTeacher
 
 CHECKPOINT = "checkpoint.pt"
@@ -259,7 +260,7 @@ class Trainer:
 
     def ingest_labels(self) -> int:
         """Fold every label stored since the last call into the DPO dataset ("skip" is dropped)."""
-        labels = self.store.labels_after(self.last_label_id)
+        labels = self.store.label_records(self.last_label_id)
         for label in labels:
             self.last_label_id = label.id
             if label.p_left is None:
@@ -405,6 +406,12 @@ class Trainer:
         torch.save(self.state_dict(), tmp)
         os.replace(tmp, run_dir / CHECKPOINT)  # never leaves a half-written checkpoint
 
+    def write_status(self, run_dir: Path) -> None:
+        """The figures the web app shows (``GET /api/stats``), after every episode."""
+        write_status(run_dir, env_steps=self.env_steps, episodes=self.episodes, sac_updates=self.sac_updates,
+                     dpo_updates=self.dpo_updates,
+                     success_rate=float(np.mean(self.recent["success"])) if self.recent["success"] else 0.0)
+
     def metrics_row(self, started: float, steps_at_start: int) -> dict[str, float]:
         elapsed = time.perf_counter() - started
         counts = self.store.counts()
@@ -476,6 +483,7 @@ def train(config: TrainConfig, progress: bool = True) -> Trainer:
         task_id = bar.add_task(f"{config.env} {config.algo}", total=config.steps, completed=trainer.env_steps, status="")
         while trainer.env_steps < config.steps:
             trainer.train_episode()
+            trainer.write_status(run_dir)
             if config.eval_every and trainer.episodes % config.eval_every == 0:
                 trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)
             if trainer.episodes % config.log_every == 0 or trainer.env_steps >= config.steps:

@@ -103,3 +103,15 @@ class LabelRecordOut(BaseModel):
     answered_at: dt.datetime
     segment_1_id: int = Field(description="the left segment")
     segment_2_id: int = Field(description="the right segment")
+
+
+class LegendMarkerOut(BaseModel):
+    name: str = Field(description="the marker: 'goal' or 'subgoal'")
+    description: str = Field(description="what the marker shows, for the page's legend")
+    css_color: str = Field(description="its colour as CSS, e.g. '#ff0000'")
+    rgba: list[float] = Field(description="its colour as the clip renderer draws it: red, green, blue, alpha, 0 to 1")
+
+
+class AnnotatorStatsOut(BaseModel):
+    annotator: str
+    labels: int = Field(description="labels this annotator has given, all sessions")

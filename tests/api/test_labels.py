@@ -25,7 +25,7 @@ def test_a_label_is_stored_with_the_lease_shown_at(client, seed, clock, store, d
     assert (record.segment_1_id, record.segment_2_id) == tuple(segment_ids)
     assert db_rows()["pair_leases"] == []  # the lease ended with the answer
     # the trainer reads it back as before
-    (label,) = store.labels_after(0)
+    (label,) = store.label_records(0)
     assert (label.id, label.p_left) == (record.id, 0.0)
 
 

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from app.status import STATUS_FIELDS, STATUS_FILE, read_status, write_status
+from trainer.status import STATUS_FIELDS, STATUS_FILE, read_status, write_status
 
 ZERO_TRAINING = {"env_steps": 0, "episodes": 0, "sac_updates": 0, "dpo_updates": 0, "success_rate": 0.0,
                  "status_updated_at": None}

@@ -4,7 +4,7 @@ from fastapi import APIRouter
 
 from app.api.deps import NowDep, SettingsDep, StoreDep
 from app.api.schemas import StatsOut
-from app.status import read_status
+from trainer.status import read_status
 
 router = APIRouter(prefix="/api/stats", tags=["stats"])
 

@@ -1,0 +1,348 @@
+// The labelling page: show a pair of clips in sync, send the annotator's answer, load the next pair.
+// Talks to the API only: GET /api/pairs/next, POST /api/labels, GET /api/stats, /api/annotators/stats,
+// /api/legend and the server-sent events of /api/events.
+"use strict";
+
+const NAME_KEY = "dipper.annotator";
+const SPEED_KEY = "dipper.speed";
+const WAIT_RETRY_MS = 5000; // while no pair is ready: ask again this often (and on every SSE event)
+const LOOP_JUMP_S = 0.25; // currentTime falling by more than this between two timeupdates = the clip looped
+
+const $ = (id) => document.getElementById(id);
+const videos = { left: $("video-left"), right: $("video-right") };
+
+const state = {
+  annotator: null,
+  pair: null, // the NextPairOut being shown
+  loading: false, // a GET /api/pairs/next is in flight
+  sending: false, // a POST /api/labels is in flight
+  waiting: false, // the API said 204: no pair ready for us
+  waitTimer: null,
+  sessionLabels: 0,
+  lastTime: new Map(), // video -> last currentTime seen, to notice loops
+};
+
+// ---- messages -------------------------------------------------------------------------------
+function showError(text) {
+  const box = $("error");
+  box.textContent = text;
+  box.hidden = !text;
+}
+
+function notice(text) {
+  $("notice").textContent = text || "";
+}
+
+async function apiError(response) {
+  // The API answers every error as JSON {"detail": "..."}; fall back to the status line.
+  try {
+    const body = await response.json();
+    if (body && typeof body.detail === "string") return body.detail;
+  } catch (_) { /* not JSON */ }
+  return `${response.status} ${response.statusText || "error"} from ${new URL(response.url).pathname}`;
+}
+
+// ---- annotator name -------------------------------------------------------------------------
+function setAnnotator(name) {
+  state.annotator = name;
+  localStorage.setItem(NAME_KEY, name);
+  const url = new URL(window.location.href);
+  if (url.searchParams.has("annotator") && url.searchParams.get("annotator") !== name) {
+    url.searchParams.set("annotator", name);
+    history.replaceState(null, "", url);
+  }
+  $("annotator-name").textContent = name;
+  $("who-name").hidden = false;
+  $("name-form").hidden = true;
+  state.sessionLabels = 0;
+  $("count-session").textContent = "0";
+  refreshAnnotatorTotal();
+  loadNext();
+}
+
+function askName() {
+  $("who-name").hidden = true;
+  $("name-form").hidden = false;
+  $("name-input").value = state.annotator || "";
+  $("name-input").focus();
+  setAnswering(false);
+}
+
+$("name-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  const name = $("name-input").value.trim();
+  if (name) setAnnotator(name);
+});
+$("change-name").addEventListener("click", askName);
+
+// ---- the clips, in sync -----------------------------------------------------------------------
+function bothCanPlay() {
+  return videos.left.readyState >= 3 && videos.right.readyState >= 3;
+}
+
+function restart(video) {
+  video.currentTime = 0;
+  state.lastTime.set(video, 0);
+}
+
+function playBoth() {
+  for (const video of Object.values(videos)) {
+    restart(video);
+    video.play().catch((err) => {
+      if (err.name !== "AbortError") showError(`cannot play the clip: ${err.message}`);
+    });
+  }
+}
+
+function onCanPlay() {
+  if (state.pair && bothCanPlay() && videos.left.paused && videos.right.paused) playBoth();
+}
+
+function onTimeUpdate(event) {
+  const video = event.target;
+  const other = video === videos.left ? videos.right : videos.left;
+  const last = state.lastTime.get(video) ?? 0;
+  state.lastTime.set(video, video.currentTime);
+  if (video.currentTime + LOOP_JUMP_S < last) {
+    // This clip looped. The longer clip (or either, when equally long) sets the pace: restart the
+    // other so both start again together; a shorter clip loops on its own until then.
+    if (!(video.duration + 0.05 < other.duration)) restart(other);
+  }
+}
+
+async function onVideoError(event) {
+  const video = event.target;
+  if (!state.pair || !video.getAttribute("src")) return;
+  const response = await fetch(video.getAttribute("src")).catch(() => null);
+  if (response && !response.ok) showError(await apiError(response));
+  else showError(`the ${video === videos.left ? "left" : "right"} clip cannot be played by this browser`);
+}
+
+for (const video of Object.values(videos)) {
+  video.addEventListener("canplay", onCanPlay);
+  video.addEventListener("timeupdate", onTimeUpdate);
+  video.addEventListener("error", onVideoError);
+}
+
+function setSpeed(rate) {
+  for (const video of Object.values(videos)) {
+    video.defaultPlaybackRate = rate;
+    video.playbackRate = rate;
+  }
+  localStorage.setItem(SPEED_KEY, String(rate));
+  for (const input of document.querySelectorAll('input[name="speed"]')) input.checked = Number(input.value) === rate;
+}
+
+for (const input of document.querySelectorAll('input[name="speed"]')) {
+  input.addEventListener("change", () => setSpeed(Number(input.value)));
+}
+
+function replay() {
+  if (state.pair) playBoth();
+}
+$("replay").addEventListener("click", replay);
+
+// ---- pairs and answers ----------------------------------------------------------------------
+function setAnswering(enabled) {
+  for (const button of document.querySelectorAll(".answer")) button.disabled = !enabled;
+  $("replay").disabled = !enabled;
+}
+
+function showPair(pair) {
+  state.pair = pair;
+  state.waiting = false;
+  $("pair").classList.remove("waiting-state");
+  $("waiting").hidden = true;
+  $("left-caption").textContent = `segment ${pair.left.segment_id}`;
+  $("right-caption").textContent = `segment ${pair.right.segment_id}`;
+  for (const [side, video] of Object.entries(videos)) {
+    video.pause();
+    state.lastTime.set(video, 0);
+    video.src = pair[side].clip_url;
+    video.load();
+  }
+  const rate = Number(localStorage.getItem(SPEED_KEY)) || 1;
+  setSpeed(rate);
+  $("pair").setAttribute("aria-busy", "false");
+  setAnswering(true);
+}
+
+function showWaiting() {
+  state.pair = null;
+  state.waiting = true;
+  for (const video of Object.values(videos)) {
+    video.pause();
+    video.removeAttribute("src");
+    video.load();
+  }
+  $("left-caption").textContent = "";
+  $("right-caption").textContent = "";
+  $("pair").classList.add("waiting-state");
+  $("pair").setAttribute("aria-busy", "false");
+  $("waiting").hidden = false;
+  setAnswering(false);
+  clearTimeout(state.waitTimer);
+  state.waitTimer = setTimeout(loadNext, WAIT_RETRY_MS);
+}
+
+async function loadNext() {
+  if (!state.annotator || state.loading) return;
+  state.loading = true;
+  clearTimeout(state.waitTimer);
+  setAnswering(false);
+  $("pair").setAttribute("aria-busy", "true");
+  try {
+    const response = await fetch(`/api/pairs/next?annotator=${encodeURIComponent(state.annotator)}`);
+    if (response.status === 204) {
+      showWaiting();
+    } else if (response.ok) {
+      showError("");
+      showPair(await response.json());
+    } else {
+      showError(await apiError(response));
+      if (response.status !== 422) showWaiting(); // a bad name needs the user; anything else: retry
+      else askName();
+    }
+  } catch (err) {
+    showError(`cannot reach the server (${err.message}); retrying every ${WAIT_RETRY_MS / 1000} s`);
+    showWaiting();
+  } finally {
+    state.loading = false;
+  }
+}
+
+const ANSWER_TEXT = { left: "left is better", right: "right is better", equal: "equally good", skip: "skipped" };
+
+async function answer(preference) {
+  if (!state.pair || state.sending || state.loading) return;
+  state.sending = true;
+  setAnswering(false);
+  const pair = state.pair;
+  try {
+    const response = await fetch("/api/labels", {
+      method: "POST",
+      headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ pair_id: pair.pair_id, annotator: state.annotator, preference }),
+    });
+    if (response.status === 201) {
+      state.sessionLabels += 1;
+      $("count-session").textContent = String(state.sessionLabels);
+      showError("");
+      notice(`Saved pair ${pair.pair_id}: ${ANSWER_TEXT[preference]}.`);
+      refreshAnnotatorTotal();
+      await loadNext();
+    } else {
+      showError(await apiError(response));
+      if (response.status === 404 || response.status === 409) await loadNext(); // this pair is done or gone
+      else setAnswering(true); // keep the pair; the user may try again
+    }
+  } catch (err) {
+    showError(`the answer was not sent: cannot reach the server (${err.message}); try again`);
+    setAnswering(true);
+  } finally {
+    state.sending = false;
+  }
+}
+
+for (const button of document.querySelectorAll(".answer")) {
+  button.addEventListener("click", () => answer(button.dataset.preference));
+}
+
+const KEYS = {
+  ArrowLeft: "left", "1": "left",
+  ArrowRight: "right", "2": "right",
+  ArrowDown: "equal", "=": "equal",
+  s: "skip", S: "skip",
+};
+
+document.addEventListener("keydown", (event) => {
+  if (event.ctrlKey || event.metaKey || event.altKey || event.repeat) return;
+  const target = event.target;
+  if (target instanceof HTMLElement && (target.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName))) {
+    if (!(target instanceof HTMLInputElement && target.type === "radio")) return; // typing a name
+  }
+  if (event.key === "r" || event.key === "R") {
+    event.preventDefault();
+    replay();
+  } else if (event.key in KEYS) {
+    event.preventDefault();
+    answer(KEYS[event.key]);
+  }
+});
+
+// ---- counts ---------------------------------------------------------------------------------
+const number = (value) => (typeof value === "number" ? value.toLocaleString("en") : "–");
+
+function showStats(stats) {
+  $("count-ready").textContent = number(stats.pairs_ready);
+  $("stat-env-steps").textContent = number(stats.env_steps);
+  $("stat-dpo-updates").textContent = number(stats.dpo_updates);
+  $("stat-success-rate").textContent =
+    typeof stats.success_rate === "number" ? `${(100 * stats.success_rate).toFixed(0)} %` : "–";
+}
+
+async function refreshStats() {
+  try {
+    const response = await fetch("/api/stats");
+    if (response.ok) showStats(await response.json());
+  } catch (_) { /* the event stream or the next answer will bring them */ }
+}
+
+async function refreshAnnotatorTotal() {
+  if (!state.annotator) return;
+  try {
+    const response = await fetch(`/api/annotators/stats?annotator=${encodeURIComponent(state.annotator)}`);
+    if (response.ok) $("count-total").textContent = number((await response.json()).labels);
+  } catch (_) { /* keep the last figure */ }
+}
+
+function listenForEvents() {
+  const source = new EventSource("/api/events");
+  const live = $("live");
+  source.addEventListener("open", () => { live.textContent = "● live"; live.classList.add("on"); });
+  source.addEventListener("error", () => { live.textContent = "○ reconnecting"; live.classList.remove("on"); });
+  source.addEventListener("stats", (event) => {
+    const stats = JSON.parse(event.data);
+    showStats(stats);
+    if (state.waiting && stats.pairs_ready > 0) loadNext();
+  });
+  source.addEventListener("pairs", () => {
+    if (state.waiting) loadNext();
+  });
+}
+
+// ---- legend ---------------------------------------------------------------------------------
+async function loadLegend() {
+  const list = $("legend-list");
+  try {
+    const response = await fetch("/api/legend");
+    if (!response.ok) throw new Error(await apiError(response));
+    list.replaceChildren(...(await response.json()).map((marker) => {
+      const item = document.createElement("li");
+      const swatch = document.createElement("span");
+      swatch.className = "swatch";
+      swatch.style.background = marker.css_color;
+      swatch.setAttribute("aria-hidden", "true");
+      item.append(swatch, `${marker.name} sphere: ${marker.description}`);
+      item.dataset.marker = marker.name;
+      return item;
+    }));
+  } catch (err) {
+    list.replaceChildren(Object.assign(document.createElement("li"), { textContent: `legend unavailable: ${err.message}` }));
+  }
+}
+
+// ---- start ----------------------------------------------------------------------------------
+function start() {
+  setAnswering(false);
+  setSpeed(Number(localStorage.getItem(SPEED_KEY)) || 1);
+  loadLegend();
+  refreshStats();
+  listenForEvents();
+  const fromUrl = (new URLSearchParams(window.location.search).get("annotator") || "").trim();
+  const name = fromUrl || (localStorage.getItem(NAME_KEY) || "").trim();
+  if (name) setAnnotator(name);
+  else askName();
+}
+
+start();
