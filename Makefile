@@ -7,8 +7,9 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STEPS ?= 20000
 RUN_DIR ?= runs/maze__dipper__0
+SERVE_DIR ?= runs/web__maze__dipper__0
 
-.PHONY: run test bench clean-venv
+.PHONY: run train test bench clean-venv
 
 $(BIN)/dipper: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -17,7 +18,12 @@ $(BIN)/dipper: pyproject.toml
 	$(BIN)/python -m pip install -q -e ".[test,bench]"
 	touch $(BIN)/dipper
 
+# the main job: trainer + labelling page on http://127.0.0.1:8000/ (Ctrl-C stops; rerun resumes)
 run: $(BIN)/dipper
+	$(BIN)/dipper serve --run-dir $(SERVE_DIR)
+
+# headless: DIPPER with the in-process scripted teacher, then an evaluation on held-out mazes
+train: $(BIN)/dipper
 	$(BIN)/dipper train --env maze --algo dipper --teacher scripted --steps $(STEPS) --seed 0 --run-dir $(RUN_DIR)
 	$(BIN)/dipper eval --run-dir $(RUN_DIR) --episodes 20 --seed 0
 
@@ -26,6 +32,9 @@ test: $(BIN)/dipper
 
 bench: $(BIN)/dipper
 	$(BIN)/python benchmarks/sac_update.py
+	$(BIN)/python benchmarks/memory.py
+	$(BIN)/python benchmarks/clips.py
+	$(BIN)/python benchmarks/api.py
 	$(BIN)/python benchmarks/maze.py
 
 clean-venv:

@@ -17,8 +17,8 @@ SUBGOAL_RGBA: tuple[float, float, float, float] = (0.0, 0.8, 1.0, 1.0)
 
 # name -> (rgba, what the annotator is told it is)
 MARKERS: dict[str, tuple[tuple[float, float, float, float], str]] = {
-    "goal": (GOAL_RGBA, "goal: where the gripper should end up"),
-    "subgoal": (SUBGOAL_RGBA, "current subgoal proposed by the higher level"),
+    "goal": (GOAL_RGBA, "where the gripper should end up"),
+    "subgoal": (SUBGOAL_RGBA, "the subgoal the higher level proposed for the current step"),
 }
 
 

@@ -2,8 +2,10 @@
 
     uvicorn --factory app.main:app_from_env     # settings from DIPPER_* variables (see app/settings.py)
 
-The app holds one ``Store`` (closed when the app shuts down); endpoints are plain ``def`` functions,
-run in FastAPI's thread pool, because the store is synchronous SQLAlchemy.
+The app holds one ``Store`` (closed when the app shuts down) and, with ``Settings.render_clips``,
+one ``ClipWorker`` thread (started and stopped with the app) that renders clips ahead and on
+demand. Endpoints are plain ``def`` functions, run in FastAPI's thread pool, because the store is
+synchronous SQLAlchemy.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from fastapi import FastAPI
 
 from app.api.errors import BodySizeLimit, install_error_handlers
 from app.api.routes import annotators, clips, events, health, labels, legend, pairs, segments, stats
+from app.clip_worker import ClipWorker
 from app.frontend import mount_frontend
 from app.settings import Settings, SettingsError
 from db import Store
@@ -59,12 +62,17 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
             f"{settings.run_dir}`) or set DIPPER_RUN_DIR to an existing run folder"
         )
     store = Store(settings.database_url)
+    worker = ClipWorker(store, settings.clip_dir, ahead=settings.clips_ahead) if settings.render_clips else None
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        if worker is not None:
+            worker.start()
         try:
             yield
         finally:
+            if worker is not None:
+                worker.stop()
             store.close()
 
     app = FastAPI(
@@ -76,6 +84,7 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
     )
     app.state.settings = settings
     app.state.store = store
+    app.state.clip_worker = worker  # None when settings.render_clips is off
     app.state.clock = clock
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)

@@ -8,6 +8,8 @@
 | ``DIPPER_LEASE_SECONDS`` | 60 | how long a pair handed to an annotator is kept from the others |
 | ``DIPPER_MAX_BODY_BYTES`` | 16384 | largest request body accepted (413 above it) |
 | ``DIPPER_CLIP_DIR`` | ``run_dir/clips`` | folder of rendered clips, ``<segment_id>.mp4`` |
+| ``DIPPER_RENDER_CLIPS`` | ``1`` | run the clip worker (``app.clip_worker``); ``0`` serves only clips already rendered |
+| ``DIPPER_CLIPS_AHEAD`` | 4 | ready pairs whose clips the worker keeps rendered ahead of the annotators |
 
 When ``DIPPER_ADMIN_TOKEN`` is unset a token is generated with ``secrets.token_urlsafe`` and
 ``admin_token_generated`` is true, so ``dipper serve`` can print it once at start.
@@ -26,6 +28,8 @@ from db.store import DATABASE_FILE
 DEFAULT_RUN_DIR = "runs/maze__dipper__0"  # the Makefile's RUN_DIR
 DEFAULT_LEASE_SECONDS = 60.0
 DEFAULT_MAX_BODY_BYTES = 16 * 1024
+DEFAULT_CLIPS_AHEAD = 4
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 MAX_LEASE_SECONDS = 24 * 3600.0
 
 
@@ -42,6 +46,8 @@ class Settings:
     lease_seconds: float = DEFAULT_LEASE_SECONDS
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
     clip_dir: Path | None = None  # None: run_dir / "clips"
+    render_clips: bool = True  # run the clip worker in the app's lifespan (tests turn it off)
+    clips_ahead: int = DEFAULT_CLIPS_AHEAD
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "run_dir", Path(self.run_dir))
@@ -54,6 +60,8 @@ class Settings:
             )
         if self.max_body_bytes <= 0:
             raise SettingsError(f"DIPPER_MAX_BODY_BYTES must be a positive number of bytes; got {self.max_body_bytes}")
+        if self.clips_ahead < 0:
+            raise SettingsError(f"DIPPER_CLIPS_AHEAD must be 0 or more pairs; got {self.clips_ahead}")
 
     @classmethod
     def for_run(cls, run_dir: str | os.PathLike, **overrides) -> "Settings":
@@ -79,6 +87,9 @@ class Settings:
             overrides["admin_token"] = env["DIPPER_ADMIN_TOKEN"]
         if env.get("DIPPER_CLIP_DIR"):
             overrides["clip_dir"] = Path(env["DIPPER_CLIP_DIR"])
+        if env.get("DIPPER_RENDER_CLIPS", "").strip():
+            overrides["render_clips"] = _flag(env, "DIPPER_RENDER_CLIPS")
+        overrides["clips_ahead"] = _number(env, "DIPPER_CLIPS_AHEAD", int, DEFAULT_CLIPS_AHEAD)
         return cls.for_run(folder, **overrides)
 
 
@@ -91,6 +102,15 @@ def _number(env: Mapping[str, str], name: str, kind: type, default: float) -> fl
     except ValueError:
         raise SettingsError(f"{name}={text!r} is not {'an integer' if kind is int else 'a number'}; "
                             f"unset it for the default {default:g}") from None
+
+
+def _flag(env: Mapping[str, str], name: str) -> bool:
+    text = env[name].strip().lower()
+    if text in _TRUE:
+        return True
+    if text in _FALSE:
+        return False
+    raise SettingsError(f"{name}={env[name]!r} is not a yes/no value; use 1 or 0")
 
 
 __all__ = ["DEFAULT_LEASE_SECONDS", "DEFAULT_MAX_BODY_BYTES", "Settings", "SettingsError"]

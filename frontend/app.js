@@ -19,6 +19,7 @@ const state = {
   waiting: false, // the API said 204: no pair ready for us
   waitTimer: null,
   sessionLabels: 0,
+  clipError: false, // the error shown is about a clip (cleared once both clips play)
   lastTime: new Map(), // video -> last currentTime seen, to notice loops
 };
 
@@ -95,7 +96,12 @@ function playBoth() {
 }
 
 function onCanPlay() {
-  if (state.pair && bothCanPlay() && videos.left.paused && videos.right.paused) playBoth();
+  // Start (or, after one clip was reloaded, restart) both together once both can play.
+  if (state.pair && bothCanPlay() && (videos.left.paused || videos.right.paused)) {
+    if (state.clipError) showError("");
+    state.clipError = false;
+    playBoth();
+  }
 }
 
 function onTimeUpdate(event) {
@@ -111,11 +117,29 @@ function onTimeUpdate(event) {
 }
 
 async function onVideoError(event) {
+  // The <video> element does not say why a clip failed: ask the API (one byte) for its JSON detail.
   const video = event.target;
-  if (!state.pair || !video.getAttribute("src")) return;
-  const response = await fetch(video.getAttribute("src")).catch(() => null);
-  if (response && !response.ok) showError(await apiError(response));
-  else showError(`the ${video === videos.left ? "left" : "right"} clip cannot be played by this browser`);
+  const src = video.getAttribute("src");
+  if (!state.pair || !src) return;
+  const side = video === videos.left ? "left" : "right";
+  const response = await fetch(src, { headers: { Range: "bytes=0-0" } }).catch(() => null);
+  if (video.getAttribute("src") !== src) return; // the page moved on to another pair
+  let retrySeconds = 0;
+  if (!response) {
+    showError(`cannot reach the server for the ${side} clip; retrying`);
+    retrySeconds = WAIT_RETRY_MS / 1000;
+  } else if (response.status === 503) { // not rendered yet, or the renderer is busy: Retry-After says when
+    retrySeconds = Number(response.headers.get("Retry-After")) || WAIT_RETRY_MS / 1000;
+    showError(`${await apiError(response)} (the ${side} clip; trying again in ${retrySeconds} s)`);
+  } else if (!response.ok) {
+    showError(await apiError(response));
+  } else {
+    showError(`the ${side} clip cannot be played by this browser (it should be H.264 mp4)`);
+  }
+  state.clipError = true;
+  if (retrySeconds) {
+    setTimeout(() => { if (video.getAttribute("src") === src) video.load(); }, retrySeconds * 1000);
+  }
 }
 
 for (const video of Object.values(videos)) {
@@ -150,6 +174,7 @@ function setAnswering(enabled) {
 
 function showPair(pair) {
   state.pair = pair;
+  state.clipError = false;
   state.waiting = false;
   $("pair").classList.remove("waiting-state");
   $("waiting").hidden = true;
@@ -230,6 +255,7 @@ async function answer(preference) {
       showError("");
       notice(`Saved pair ${pair.pair_id}: ${ANSWER_TEXT[preference]}.`);
       refreshAnnotatorTotal();
+      refreshStats();
       await loadNext();
     } else {
       showError(await apiError(response));
@@ -323,7 +349,11 @@ async function loadLegend() {
       swatch.className = "swatch";
       swatch.style.background = marker.css_color;
       swatch.setAttribute("aria-hidden", "true");
-      item.append(swatch, `${marker.name} sphere: ${marker.description}`);
+      const name = document.createElement("strong");
+      name.textContent = `${marker.name} sphere`;
+      const text = document.createElement("span");
+      text.append(name, `: ${marker.description}`);
+      item.append(swatch, text);
       item.dataset.marker = marker.name;
       return item;
     }));

@@ -59,7 +59,8 @@ def clock() -> FakeClock:
 def settings(tmp_path):
     from app.settings import Settings
 
-    return Settings.for_run(tmp_path, admin_token=ADMIN_TOKEN, lease_seconds=60, max_body_bytes=16 * 1024)
+    return Settings.for_run(tmp_path, admin_token=ADMIN_TOKEN, lease_seconds=60, max_body_bytes=16 * 1024,
+                            render_clips=False)  # the fake segments of these tests cannot replay in MuJoCo
 
 
 @pytest.fixture

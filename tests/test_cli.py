@@ -106,6 +106,16 @@ def test_unreadable_checkpoint_is_reported_and_kept(tmp_path):
     assert missing.returncode == 2 and "dipper train" in missing.stderr
 
 
-def test_unbuilt_commands_say_so():
-    result = dipper("serve")
-    assert result.returncode == 2 and "not built yet" in result.stderr
+def test_serve_refuses_a_busy_port_and_a_foreign_run_folder(trained_run, tmp_path):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = dipper("serve", "--run-dir", str(tmp_path / "fresh"), "--port", str(port))
+    assert result.returncode == 2 and "pick another with --port" in result.stderr
+    before = folder_digest(trained_run)
+    result = dipper("serve", "--run-dir", str(trained_run), "--port", "0")
+    assert result.returncode == 2 and "made by another config" in result.stderr
+    assert folder_digest(trained_run) == before

@@ -88,6 +88,20 @@ def test_her_buffer_is_a_ring_over_episodes() -> None:
         buffer.store_episode(np.zeros(3), np.zeros((horizon, 3)), np.zeros((horizon + 1, 3)), np.zeros((horizon, 3)), np.zeros((horizon, 2)))
 
 
+def test_her_buffer_checkpoint_round_trip() -> None:
+    horizon = 4
+    buffer = filled_buffer(5, coded_episodes(3, horizon), horizon)
+    checkpoint = io.BytesIO()
+    torch.save(buffer.state_dict(), checkpoint)
+    checkpoint.seek(0)
+    restored = filled_buffer(5, [], horizon)
+    restored.load_state_dict(torch.load(checkpoint, weights_only=False))
+    assert len(restored) == 3 and restored.pos == 3 and not restored.full
+    a, b = buffer.sample(64, np.random.default_rng(5)), restored.sample(64, np.random.default_rng(5))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+
+
 def _rss_bytes() -> int:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")

@@ -15,23 +15,26 @@ lasts between ``min_seconds`` and ``max_seconds`` (1 to 3 s by default). On each
 | marker | colour (``*_RGBA``) | meaning |
 | --- | --- | --- |
 | goal | red sphere | the desired goal g* (``segment.desired_goal``) |
-| current subgoal | cyan sphere | g_t, the subgoal the primitive is chasing in this frame |
-| past subgoals | faded cyan, smaller | g_0 .. g_{t-1} of this segment |
-| trail | small amber dots | where the gripper (the achieved goal) has been in this clip |
+| subgoal | cyan sphere | g_t, the subgoal the primitive is chasing in this frame |
+| past_subgoal (``history=True``) | faded cyan, smaller | g_0 .. g_{t-1} of this segment |
+| trail (``history=True``) | amber line | where the gripper (the achieved goal) has been |
 
-``LEGEND`` lists them (name, text, CSS colour) for the frontend. The scene's own sites (the maze
-env's red ``target0``) are hidden so the markers are the only goal drawn.
+The goal and subgoal colours come from ``app.legend`` (which ``GET /api/legend`` serves to the
+labelling page), so clip and legend agree; ``legend(history)`` lists what a renderer draws. The
+scene's own sites (the maze env's red ``target0``) are hidden, so the goal marker is drawn once.
 
 Task-generic: the renderer builds the segment's environment from ``trainer.tasks.TASKS[segment.env]``
 and installs each frame with the env's ``set_replay_state(context, desired_goal, state)`` (the maze
 env's context is its flattened (10, 11) maze). It uses the env's ``camera`` (a ``mujoco.MjvCamera``)
-when it has one, and draws the geoms in the env's optional ``_see_through`` set translucent, as
-the env's own ``render()`` does.
+when it has one. The geoms in the env's optional ``_see_through`` set (the maze: the arm above
+the gripper) are hidden by default (``see_through="hide"``: the gripper and every maze cell stay
+in view), or drawn translucent as the env's own ``render()`` does (``"translucent"``).
 
-Speed. Mesa's software rasteriser spends most of its time on multisampling and shadow maps, so
-the renderer's model copy turns them off (``vis.quality.offsamples = 0``, ``shadowsize = 0``) and
-the scene flags for shadows, reflections and the skybox; ``benchmarks/clips.py`` compares it with
-the env's ``render()``.
+Speed. Mesa's software rasteriser spends most of its time on multisampling, shadow maps and
+large translucent geoms, so the renderer's own env (a private model) turns them off
+(``vis.quality.offsamples = 0``, ``shadowsize = 0``, the scene flags for shadows, reflections and
+the skybox, the hidden arm) and draws its marker spheres coarse; the gripper trail is GL lines.
+``benchmarks/clips.py`` compares it with the env's ``render()``.
 
 Threads. A ``ClipRenderer`` owns an OpenGL context, which is bound to the thread that made it and
 is not thread-safe: make one renderer per process or thread, and call it only from the thread
@@ -53,37 +56,42 @@ import imageio
 import mujoco
 import numpy as np
 
+import app.legend as _legend  # imports nothing: the one source of the marker colours
 from db.schemas import Segment
 
-GOAL_RGBA = (0.90, 0.10, 0.10, 1.0)
-"""The desired goal: opaque red."""
-SUBGOAL_RGBA = (0.00, 0.80, 0.95, 1.0)
-"""The current subgoal g_t: opaque cyan."""
-PAST_SUBGOAL_RGBA = (0.00, 0.80, 0.95, 0.35)
-"""Subgoals earlier in the segment: the subgoal colour, faded."""
-TRAIL_RGBA = (1.00, 0.65, 0.00, 0.9)
-"""The achieved-goal trail: amber."""
+GOAL_RGBA = _legend.GOAL_RGBA
+"""The desired goal: red (``app.legend``, shared with the labelling page's legend)."""
+SUBGOAL_RGBA = _legend.SUBGOAL_RGBA
+"""The current subgoal g_t: cyan (``app.legend``)."""
+PAST_SUBGOAL_RGBA = (*SUBGOAL_RGBA[:3], 0.35)
+"""Subgoals earlier in the segment (``history=True`` only): the subgoal colour, faded."""
+TRAIL_RGBA = (1.00, 0.65, 0.00, 1.0)
+"""The achieved-goal trail (``history=True`` only): amber."""
 
-GOAL_RADIUS = 0.02
+GOAL_RADIUS = 0.02  # as the maze's target0 site
 SUBGOAL_RADIUS = 0.016
 PAST_SUBGOAL_RADIUS = 0.011
-TRAIL_RADIUS = 0.005
+TRAIL_WIDTH = 3.0
+"""Pixels: the trail is drawn as GL lines (cheap, unlike a string of tessellated spheres)."""
+MARKER_SLICES, MARKER_STACKS = 12, 8
+"""Sphere tessellation of the clip model (MuJoCo's 28 x 16 costs Mesa much on tiny markers)."""
 SEE_THROUGH_ALPHA = 0.3
-"""Opacity of the env's ``_see_through`` geoms (the maze env's arm), as in its ``render()``."""
+"""Opacity of the env's ``_see_through`` geoms with ``see_through="translucent"``, as in its ``render()``."""
+SEE_THROUGH_MODES = ("hide", "translucent", "opaque")
 
-
-def _css(rgba: tuple[float, float, float, float]) -> str:
-    r, g, b, a = rgba
-    return f"rgba({round(r * 255)}, {round(g * 255)}, {round(b * 255)}, {a:g})"
-
-
-LEGEND: tuple[dict[str, str], ...] = (
-    {"name": "goal", "label": "goal", "color": _css(GOAL_RGBA)},
-    {"name": "subgoal", "label": "current subgoal", "color": _css(SUBGOAL_RGBA)},
-    {"name": "past_subgoal", "label": "earlier subgoals", "color": _css(PAST_SUBGOAL_RGBA)},
-    {"name": "trail", "label": "gripper path", "color": _css(TRAIL_RGBA)},
+HISTORY_LEGEND: tuple[dict[str, object], ...] = (
+    {"name": "past_subgoal", "description": "earlier subgoals of this segment",
+     "css_color": _legend.css_color(PAST_SUBGOAL_RGBA), "rgba": list(PAST_SUBGOAL_RGBA)},
+    {"name": "trail", "description": "where the gripper has been in this clip",
+     "css_color": _legend.css_color(TRAIL_RGBA), "rgba": list(TRAIL_RGBA)},
 )
-"""What the frontend shows beside a clip: marker name, text and CSS colour (JSON-ready)."""
+"""Legend entries (in ``app.legend.legend()``'s shape) of the two markers ``history=True`` adds."""
+
+
+def legend(history: bool = False) -> list[dict[str, object]]:
+    """The markers a renderer made with ``history`` draws, as ``GET /api/legend`` shows them."""
+    return _legend.legend() + (list(HISTORY_LEGEND) if history else [])
+
 
 MACRO_BLOCK = 16
 """Width and height must be multiples of this (H.264 macro blocks; no resizing by imageio)."""
@@ -102,6 +110,20 @@ def frame_indices(num_steps: int, k: int, max_frames: int) -> list[tuple[int, in
     return [candidates[i] for i in keep]
 
 
+def clip_timing(
+    num_steps: int, k: int, fps: int = 30, min_seconds: float = 1.0, max_seconds: float = 3.0
+) -> tuple[list[tuple[int, int]], int]:
+    """The frames ``(t, j)`` of a ``num_steps`` x ``k`` segment's clip and its (integer) fps.
+
+    At most ``fps * max_seconds`` frames; a clip with fewer than ``fps * min_seconds`` plays at
+    ``floor(frames / min_seconds)`` fps instead, so it lasts ``min_seconds`` to ``2 * min_seconds``.
+    """
+    frames = frame_indices(num_steps, k, max(2, int(fps * max_seconds)))
+    if len(frames) / fps < min_seconds:
+        fps = max(1, math.floor(len(frames) / min_seconds))
+    return frames, int(fps)
+
+
 class ClipRenderer:
     """Renders segments to mp4 clips; one per thread (see the module docstring)."""
 
@@ -113,13 +135,23 @@ class ClipRenderer:
         min_seconds: float = 1.0,
         max_seconds: float = 3.0,
         crf: int = 23,
+        history: bool = False,
+        see_through: str = "hide",
     ) -> None:
         """Args:
             width, height: clip size in pixels, multiples of 16.
             fps: the frame rate of clips with enough frames; shorter ones play slower.
             min_seconds, max_seconds: every clip lasts this long or between.
             crf: libx264 quality (lower is better and larger; 23 is x264's default).
+            history: also draw the earlier subgoals (faded) and the gripper's trail; their colours
+                are ``HISTORY_LEGEND``, not (yet) in ``app.legend``, so the page does not list them.
+            see_through: what to do with the env's ``_see_through`` geoms (the maze: the arm above
+                the gripper, which would hide maze cells): ``"hide"`` them (the default: Mesa
+                spends about 70% of a frame on the translucent arm), draw them ``"translucent"``
+                as the env's ``render()`` does, or leave them ``"opaque"``.
         """
+        if see_through not in SEE_THROUGH_MODES:
+            raise ValueError(f"see_through must be one of {', '.join(SEE_THROUGH_MODES)}; got {see_through!r}")
         if width <= 0 or height <= 0 or width % MACRO_BLOCK or height % MACRO_BLOCK:
             raise ValueError(
                 f"clip size {width}x{height} is not a multiple of {MACRO_BLOCK} pixels; "
@@ -134,6 +166,8 @@ class ClipRenderer:
         self.fps = int(fps)
         self.min_seconds, self.max_seconds = float(min_seconds), float(max_seconds)
         self.crf = int(crf)
+        self.history = bool(history)
+        self.see_through = see_through
         self._thread = threading.get_ident()
         self._envs: dict[str, object] = {}
         self._renderers: dict[str, mujoco.Renderer] = {}
@@ -144,11 +178,7 @@ class ClipRenderer:
 
     def timing(self, num_steps: int, k: int) -> tuple[list[tuple[int, int]], int]:
         """The frames ``(t, j)`` a segment of ``num_steps`` x ``k`` steps shows, and the fps."""
-        frames = frame_indices(num_steps, k, max(2, int(self.fps * self.max_seconds)))
-        fps = self.fps
-        if len(frames) / fps < self.min_seconds:
-            fps = max(1, math.floor(len(frames) / self.min_seconds))
-        return frames, fps
+        return clip_timing(num_steps, k, self.fps, self.min_seconds, self.max_seconds)
 
     def render_frames(self, segment: Segment) -> tuple[np.ndarray, int]:
         """``(frames (n, height, width, 3) uint8, fps)`` of the clip of ``segment``."""
@@ -172,7 +202,7 @@ class ClipRenderer:
         goal = np.asarray(segment.desired_goal, dtype=np.float64)
         subgoals = np.asarray(segment.subgoals, dtype=np.float64)
         achieved = np.asarray(segment.achieved, dtype=np.float64)
-        see_through = getattr(env, "_see_through", ())
+        see_through = getattr(env, "_see_through", ()) if self.see_through == "translucent" else ()
         camera = getattr(env, "camera", None)
         images = np.empty((len(frames), self.height, self.width, 3), dtype=np.uint8)
         for n, (t, j) in enumerate(frames):
@@ -187,10 +217,12 @@ class ClipRenderer:
                     geom = scene.geoms[i]
                     if geom.objtype == mujoco.mjtObj.mjOBJ_GEOM and geom.objid in see_through:
                         geom.rgba[3] = SEE_THROUGH_ALPHA
-            for point in (achieved[tt, jj] for tt, jj in frames[: n + 1]):
-                _add_sphere(scene, point, TRAIL_RADIUS, TRAIL_RGBA)
-            for past in subgoals[:t]:
-                _add_sphere(scene, past, PAST_SUBGOAL_RADIUS, PAST_SUBGOAL_RGBA)
+            if self.history:
+                trail = [achieved[tt, jj] for tt, jj in frames[: n + 1]]
+                for start, end in zip(trail[:-1], trail[1:]):
+                    _add_line(scene, start, end, TRAIL_WIDTH, TRAIL_RGBA)
+                for past in subgoals[:t]:
+                    _add_sphere(scene, past, PAST_SUBGOAL_RADIUS, PAST_SUBGOAL_RGBA)
             _add_sphere(scene, subgoals[t], SUBGOAL_RADIUS, SUBGOAL_RGBA)
             _add_sphere(scene, goal, GOAL_RADIUS, GOAL_RGBA)
             renderer.render(out=images[n])
@@ -256,6 +288,10 @@ class ClipRenderer:
             quality = env.model.vis.quality
             quality.offsamples = 0  # no multisampling
             quality.shadowsize = 0  # no shadow maps
+            quality.numslices, quality.numstacks = MARKER_SLICES, MARKER_STACKS
+            if self.see_through == "hide":  # alpha 0: update_scene leaves them out altogether
+                hidden = sorted(getattr(env, "_see_through", ()))
+                env.model.geom_rgba[hidden, 3] = 0.0
             env.model.vis.global_.offwidth = max(env.model.vis.global_.offwidth, self.width)
             env.model.vis.global_.offheight = max(env.model.vis.global_.offheight, self.height)
             renderer = trainer.gl.make_renderer(env.model, self.height, self.width)
@@ -300,6 +336,19 @@ def _add_sphere(scene: mujoco.MjvScene, position: np.ndarray, radius: float, rgb
     scene.ngeom += 1
 
 
+def _add_line(scene: mujoco.MjvScene, start: np.ndarray, end: np.ndarray, width: float, rgba) -> None:
+    """Append a GL line from ``start`` to ``end`` (``width`` pixels) to ``scene``; skipped when full."""
+    if scene.ngeom >= scene.maxgeom:
+        return
+    geom = scene.geoms[scene.ngeom]
+    mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_LINE, np.zeros(3), np.zeros(3), np.eye(3).ravel(),
+                        np.asarray(rgba, dtype=np.float32))
+    mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_LINE, width,
+                         np.asarray(start, dtype=np.float64)[:3], np.asarray(end, dtype=np.float64)[:3])
+    scene.ngeom += 1
+
+
 __all__ = [
-    "ClipRenderer", "GOAL_RGBA", "LEGEND", "PAST_SUBGOAL_RGBA", "SUBGOAL_RGBA", "TRAIL_RGBA", "frame_indices",
+    "ClipRenderer", "GOAL_RGBA", "HISTORY_LEGEND", "PAST_SUBGOAL_RGBA", "SUBGOAL_RGBA", "TRAIL_RGBA",
+    "clip_timing", "frame_indices", "legend",
 ]

@@ -1,0 +1,262 @@
+"""The labelling page in a real browser, and the event stream over real HTTP.
+
+The app runs under uvicorn on a free loopback port (a background thread) on a run folder whose
+store holds one pair of two segments, with two small H.264 clips in its clip folder. The browser
+test drives Debian's Chromium through Playwright (``apt-get install -y chromium``; Playwright's own
+browser download is never used) and checks the answer in the SQLite file with ``sqlite3``.
+
+``DIPPER_SCREENSHOT=/path.png`` makes the browser test save screenshots of the page (1280x800): the
+pair at ``/path.png``, the waiting state after the answer at ``/path-waiting.png``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import shutil
+import socket
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from conftest import ADMIN_TOKEN, build_segment
+from db import Store
+
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run"]
+STATS_KEYS = {"segments", "pairs", "pairs_ready", "pairs_leased", "labels", "env_steps", "episodes", "sac_updates",
+              "dpo_updates", "success_rate", "status_updated_at"}
+
+
+def write_clip(path: Path, seed: int, frames: int = 24, size: int = 64) -> None:
+    """A small valid H.264 mp4 (yuv420p) of coloured noise."""
+    import imageio.v2 as imageio
+
+    rng = np.random.default_rng(seed)
+    tint = rng.integers(0, 256, size=3)
+    video = (rng.integers(0, 256, size=(frames, size, size, 3)) // 2 + tint // 2).astype(np.uint8)
+    imageio.mimwrite(path, list(video), fps=12, codec="libx264", pixelformat="yuv420p", macro_block_size=16)
+
+
+@dataclasses.dataclass
+class LiveRun:
+    url: str
+    run_dir: Path
+    pair_id: int
+    segment_ids: list[int]
+    server: object  # uvicorn.Server
+
+    @property
+    def db_file(self) -> Path:
+        return self.run_dir / "dipper.db"
+
+
+@pytest.fixture
+def live_run(tmp_path) -> Iterator[LiveRun]:
+    import uvicorn
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    store = Store.for_run(tmp_path)
+    try:
+        rng = np.random.default_rng(0)
+        segment_ids = store.add_segments([build_segment(rng), build_segment(rng)])
+        (pair_id,) = store.add_pairs([(segment_ids[0], segment_ids[1])])
+    finally:
+        store.close()
+    clip_dir = tmp_path / "clips"
+    clip_dir.mkdir()
+    for seed, segment_id in enumerate(segment_ids):
+        write_clip(clip_dir / f"{segment_id}.mp4", seed)
+
+    overrides = {"admin_token": ADMIN_TOKEN}
+    if "render_clips" in {field.name for field in dataclasses.fields(Settings)}:
+        overrides["render_clips"] = False  # the clips above are the ones served
+    app = create_app(Settings.for_run(tmp_path, **overrides))
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        assert thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.02)
+    try:
+        yield LiveRun(f"http://127.0.0.1:{port}", tmp_path, pair_id, segment_ids, server)
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        sock.close()
+        assert not thread.is_alive(), "uvicorn did not shut down (an event stream kept it open?)"
+        assert app.state.internal_errors == 0, "a request reached the last-resort 500 handler"
+
+
+def label_rows(db_file: Path) -> list[tuple]:
+    connection = sqlite3.connect(db_file)
+    try:
+        return connection.execute("SELECT pair_id, annotator, preference FROM labels ORDER BY id").fetchall()
+    finally:
+        connection.close()
+
+
+# ---- server-sent events -------------------------------------------------------------------------
+
+def read_events(lines: Iterator[str], count: int, timeout: float = 10.0) -> list[tuple[str, dict]]:
+    """The next ``count`` named events (comments and the retry field skipped) as (name, JSON data)."""
+    events, name, data, deadline = [], None, [], time.monotonic() + timeout
+    for line in lines:
+        assert time.monotonic() < deadline, f"only {events} within {timeout} s"
+        if line == "":
+            if name is not None:
+                events.append((name, json.loads("\n".join(data))))
+                if len(events) == count:
+                    return events
+            name, data = None, []
+        elif line.startswith("event:"):
+            name = line[len("event:"):].strip()
+        elif line.startswith("data:"):
+            data.append(line[len("data:"):].strip())
+    raise AssertionError(f"the stream ended after {events}")
+
+
+def open_connections(server) -> int:
+    return len(server.server_state.connections)
+
+
+def test_event_stream_sends_stats_then_new_pairs_and_ends_on_disconnect(live_run, monkeypatch):
+    from app.api.routes import events
+
+    monkeypatch.setattr(events, "POLL_SECONDS", 0.1)
+    with httpx.Client(base_url=live_run.url, timeout=10) as client:
+        with client.stream("GET", "/api/events") as response:
+            assert response.status_code == 200
+            assert response.headers["content-type"].startswith("text/event-stream")
+            lines = response.iter_lines()
+            ((name, stats),) = read_events(lines, 1)
+            assert name == "stats"
+            assert set(stats) == STATS_KEYS
+            assert (stats["segments"], stats["pairs"], stats["pairs_ready"], stats["labels"]) == (2, 1, 1, 0)
+            assert stats == client.get("/api/stats").json()
+
+            store = Store.for_run(live_run.run_dir)  # the trainer adds a pair
+            try:
+                store.add_pairs([(live_run.segment_ids[1], live_run.segment_ids[0])])
+            finally:
+                store.close()
+            (pairs_name, pairs), (stats_name, stats) = read_events(lines, 2)
+            assert (pairs_name, pairs) == ("pairs", {"pairs_ready": 2})
+            assert stats_name == "stats" and stats["pairs"] == 2 and stats["pairs_ready"] == 2
+    # the client has gone: the stream notices and its connection closes
+    deadline = time.monotonic() + 5
+    while open_connections(live_run.server) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert open_connections(live_run.server) == 0
+
+
+def test_event_stream_ends_by_itself_and_tells_the_client_to_reconnect(live_run, monkeypatch):
+    from app.api.routes import events
+
+    monkeypatch.setattr(events, "POLL_SECONDS", 0.05)
+    monkeypatch.setattr(events, "STREAM_SECONDS", 0.3)
+    started = time.monotonic()
+    with httpx.Client(base_url=live_run.url, timeout=10) as client:
+        with client.stream("GET", "/api/events") as response:
+            lines = list(response.iter_lines())  # returns only because the server ends the stream
+    assert time.monotonic() - started < 5
+    assert lines[0] == f"retry: {events.RETRY_MILLISECONDS}"
+    assert [line for line in lines if line.startswith("event:")] == ["event: stats"]  # nothing changed after
+
+
+# ---- the labelling page in Chromium -------------------------------------------------------------
+
+@contextlib.contextmanager
+def chromium_page(viewport=(1280, 800)):
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed and could not be (apt-get install -y chromium; .ci/run does it)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=chromium, headless=True, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
+            yield page
+        finally:
+            browser.close()
+
+
+def test_labelling_page_plays_both_clips_and_stores_the_arrow_key_answer(live_run):
+    with chromium_page() as page:
+        problems: list[str] = []
+        page.on("pageerror", lambda error: problems.append(f"page error: {error}"))
+        page.on("console", lambda message: problems.append(message.text) if message.type == "error" else None)
+        page.on("response", lambda response: problems.append(f"{response.status} {response.url}")
+                if response.status >= 400 else None)
+
+        page.goto(f"{live_run.url}/?annotator=tester")
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('video')].every(v => v.readyState >= 3 && !v.paused)",
+            timeout=20_000,
+        )
+        assert page.evaluate("localStorage.getItem('dipper.annotator')") == "tester"
+        assert page.text_content("#annotator-name") == "tester"
+        assert page.text_content("#left-caption") == f"segment {live_run.segment_ids[0]}"
+        assert page.text_content("#right-caption") == f"segment {live_run.segment_ids[1]}"
+        page.wait_for_selector("#legend-list [data-marker='subgoal']")
+        page.wait_for_function("() => document.getElementById('count-ready').textContent === '1'")
+        assert page.is_visible("#waiting") is False
+        if os.environ.get("DIPPER_SCREENSHOT"):
+            page.screenshot(path=os.environ["DIPPER_SCREENSHOT"])
+
+        page.keyboard.press("ArrowRight")
+        deadline = time.monotonic() + 10
+        while not label_rows(live_run.db_file) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert label_rows(live_run.db_file) == [(live_run.pair_id, "tester", "right")]
+
+        # the only pair is answered: the page says it waits for the trainer, and counts the answer
+        page.wait_for_selector("#waiting", state="visible", timeout=10_000)
+        page.wait_for_function("() => document.getElementById('count-session').textContent === '1'")
+        page.wait_for_function("() => document.getElementById('count-total').textContent === '1'")
+        page.wait_for_function("() => document.getElementById('count-ready').textContent === '0'")
+        assert page.locator(".answer").first.is_disabled()
+        if os.environ.get("DIPPER_SCREENSHOT"):
+            page.screenshot(path=os.environ["DIPPER_SCREENSHOT"].replace(".png", "-waiting.png"))
+        assert page.is_hidden("#error")
+        assert problems == []
+
+
+def test_page_asks_for_a_name_and_shows_the_apis_error_for_a_missing_clip(live_run):
+    (live_run.run_dir / "clips" / f"{live_run.segment_ids[1]}.mp4").unlink()
+    with chromium_page() as page:
+        page.goto(live_run.url + "/")
+        page.wait_for_selector("#name-input", state="visible")
+        assert page.locator(".answer").first.is_disabled()
+        page.keyboard.press("ArrowLeft")  # typing goes to the name, not to an answer
+        page.fill("#name-input", "  bea  ")
+        page.press("#name-input", "Enter")
+        page.wait_for_selector("#error", state="visible", timeout=20_000)
+        detail = page.text_content("#error")
+        assert f"segment {live_run.segment_ids[1]} has no clip yet" in detail, detail
+        assert page.evaluate("localStorage.getItem('dipper.annotator')") == "bea"
+        assert page.text_content("#annotator-name") == "bea"
+
+        page.keyboard.press("s")  # the annotator can still skip the pair
+        deadline = time.monotonic() + 10
+        while not label_rows(live_run.db_file) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert label_rows(live_run.db_file) == [(live_run.pair_id, "bea", "skip")]
+        page.wait_for_selector("#waiting", state="visible", timeout=10_000)
