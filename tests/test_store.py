@@ -5,28 +5,14 @@ import sqlite3
 import numpy as np
 import pytest
 
+from conftest import build_segment
 from db import DuplicateLabelError, Segment, Store, UnknownPairError
-
-
-def make_segment(rng: np.random.Generator, steps: int = 3, k: int = 4) -> Segment:
-    return Segment(
-        env="maze",
-        episode=int(rng.integers(100)),
-        start_step=0,
-        desired_goal=rng.normal(size=3).astype(np.float32),
-        higher_obs=rng.normal(size=(steps, 3)).astype(np.float32),
-        subgoals=rng.normal(size=(steps, 3)).astype(np.float32),
-        achieved=rng.normal(size=(steps, k + 1, 3)).astype(np.float32),
-        replay_states=rng.normal(size=(steps, k + 1, 7)),
-        step_rewards=rng.normal(size=steps).astype(np.float32),
-        context=rng.integers(0, 2, size=110).astype(np.float32),
-    )
 
 
 def test_segments_pairs_and_labels_round_trip(tmp_path):
     rng = np.random.default_rng(0)
     store = Store.for_run(tmp_path)
-    segments = [make_segment(rng) for _ in range(4)]
+    segments = [build_segment(rng) for _ in range(4)]
     ids = store.add_segments(segments)
     assert ids == [s.id for s in segments] and len(set(ids)) == 4
     loaded = store.segment(ids[2])
@@ -58,7 +44,7 @@ def test_segments_pairs_and_labels_round_trip(tmp_path):
 def test_bad_labels_change_nothing(tmp_path):
     rng = np.random.default_rng(1)
     store = Store.for_run(tmp_path)
-    a, b = store.add_segments([make_segment(rng), make_segment(rng)])
+    a, b = store.add_segments([build_segment(rng), build_segment(rng)])
     (pair,) = store.add_pairs([(a, b)])
     store.add_label(pair, "ann", "right")
     with pytest.raises(DuplicateLabelError):

@@ -296,7 +296,7 @@ class Trainer:
         for _ in range(self.config.higher_updates):
             obs, goal, achieved, subgoals, preference = self.preferences.sample(self.config.higher_batch_size, self.rng)
             batch, _, length, obs_dim = obs.shape
-            goal = np.broadcast_to(goal[:, :, None, :], (batch, 2, length, goal.shape[-1]))
+            goal = np.repeat(goal[:, :, None, :], length, axis=2)  # g* at every step: (B, 2, L, G)
             inputs = self.higher_inputs(obs, goal)  # (B, 2, L, D)
             anchor = self.anchor(goal, achieved)
             anchor = None if anchor is None else torch.as_tensor(anchor)
