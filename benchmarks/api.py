@@ -1,6 +1,6 @@
 """The labelling API under load, and the time from `dipper serve` to the first labelable pair.
 
-Starts the real `dipper serve` (trainer process included, small networks) on a fresh run folder,
+Starts the real `dipper serve` (its trainer at the default configuration) on a fresh run folder,
 times how long until `GET /api/pairs/next` first hands out a pair, then adds enough pairs to the
 store for the load (straight into SQLite, so the load measures the API, not the trainer's pace),
 and runs 32 concurrent scripted labellers on loopback for a fixed time: each asks for a pair and
@@ -29,9 +29,7 @@ import httpx
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-TRAINER_FLAGS = ["--lower.hidden", "64", "--lower.layers", "2", "--lower.batch-size", "128",
-                 "--higher-hidden", "64", "--higher-layers", "2", "--segment-length", "5",
-                 "--feedback-every", "1", "--pairs-per-feedback", "5", "--eval-every", "0", "--torch-threads", "1"]
+TRAINER_FLAGS = ["--torch-threads", "1"]  # the default trainer, leaving a core to the web app
 
 
 def free_port() -> int:

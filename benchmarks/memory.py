@@ -3,7 +3,8 @@
 A training run only fills A.2.1's 1e7-transition buffer after ~44k episodes, far beyond a
 benchmark's budget, so this script builds the trainer at its defaults, writes synthetic episodes
 into every slot of the lower level's buffer, trains a few episodes (SAC at 3×512, batch 1024, and
-the DPO update), and reports the process's peak resident memory.
+the DPO update), writes a checkpoint (which holds the buffer), and reports the process's peak
+resident memory after each stage.
 
     python benchmarks/memory.py            # prints one JSON line
 """
@@ -14,6 +15,7 @@ import json
 import resource
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -40,6 +42,8 @@ def main() -> None:
         after_fill = peak_rss_gb()
         for _ in range(3):
             trainer.train_episode()
+        after_training = peak_rss_gb()
+        trainer.save(Path(run_dir))  # the checkpoint holds the whole buffer
         print(json.dumps({
             "buffer_episodes": buffer.n_episodes,
             "buffer_transitions": buffer.n_episodes * buffer.horizon,
@@ -47,7 +51,8 @@ def main() -> None:
             "batch_size": config.lower.batch_size,
             "peak_rss_gb_after_init": round(after_init, 3),
             "peak_rss_gb_buffer_full": round(after_fill, 3),
-            "peak_rss_gb_after_training": round(peak_rss_gb(), 3),
+            "peak_rss_gb_after_training": round(after_training, 3),
+            "peak_rss_gb_after_checkpoint": round(peak_rss_gb(), 3),
             "seconds": round(time.perf_counter() - started, 1),
         }))
 

@@ -7,7 +7,9 @@ Both agents get the maze lower level's shapes (observation 113 = 3 gripper + 110
 entropy coefficient (``--sb3-ent-coef``, default 0.05 as in A.2.1): that skips its
 entropy-coefficient optimiser, so it is SB3's cheaper setting and the same algorithm as ours.
 Timed blocks alternate between the two (and swap order every round) so that load from other
-processes hits both alike; the median over rounds is reported.
+processes hits both alike. Reported: the median updates/s over rounds, the ratio of the medians
+and the median of per-round ratios ("paired": adjacent blocks see the same machine), plus the
+load average, because on a shared machine other processes can slow both several-fold.
 
     .venv/bin/python benchmarks/sac_update.py [--hidden 512 --layers 3 --batch-size 1024 --rounds 5]
 """

@@ -137,6 +137,7 @@ class Trainer:
         self.dpo_updates = 0
         self.labels_given = 0  # by the in-process teacher, counted against the budget
         self.last_label_id = 0
+        self.sent_pairs = False  # this process has sent no pairs yet
         # segments of the last feedback_every episodes; a segment may appear in several pairs
         self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_length * config.feedback_every)
         self.segment_cache: dict[int, Segment] = {}
@@ -250,6 +251,7 @@ class Trainer:
         self.segment_cache.update({self.candidates[i].id: self.candidates[i] for i in fresh})
         pairs = [(self.candidates[a], self.candidates[b]) for a, b in picks]
         pair_ids = self.store.add_pairs([(a.id, b.id) for a, b in pairs])
+        self.sent_pairs = True
         if self.teacher is None:
             return
         for pair_id, (left, right) in zip(pair_ids, pairs):
@@ -341,8 +343,8 @@ class Trainer:
 
         self.candidates.extend(self.cut_segments(episode))
         self.episodes += 1
-        if self.episodes % self.config.feedback_every == 0:
-            self.feedback_round()
+        if self.episodes % self.config.feedback_every == 0 or not self.sent_pairs:
+            self.feedback_round()  # the first round comes as soon as two segments exist
         self.ingest_labels()
         self.last_losses = {**self.lower_update(), **self.higher_update()} or self.last_losses
         self.recent["success"].append(float(episode.success))
