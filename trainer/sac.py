@@ -205,10 +205,13 @@ class HERBuffer:
     _ARRAYS = ("context", "state", "achieved", "goal", "action")
 
     def state_dict(self) -> dict[str, Any]:
-        """The stored episodes only (not the empty capacity), for checkpoints."""
+        """The stored episodes only (not the empty capacity), for checkpoints.
+
+        The arrays are views, not copies (a full A.2.1 buffer is 0.5 GB): write them out before
+        the buffer changes, e.g. with ``np.savez``, which streams them to disk.
+        """
         filled = len(self)
-        return {"pos": self.pos, "full": self.full,
-                **{name: getattr(self, name)[:filled].copy() for name in self._ARRAYS}}
+        return {"pos": self.pos, "full": self.full, **{name: getattr(self, name)[:filled] for name in self._ARRAYS}}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         filled = len(state["state"])

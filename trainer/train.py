@@ -30,6 +30,7 @@ from trainer.status import write_status
 from trainer.teacher import ScriptedTeacher
 
 CHECKPOINT = "checkpoint.pt"
+REPLAY = "replay.npz"  # the hindsight buffers, beside the checkpoint (streamed, never pickled)
 CONFIG = "config.json"
 METRICS = "metrics.csv"
 EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
@@ -373,13 +374,11 @@ class Trainer:
             "counters": {name: getattr(self, name) for name in
                          ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given", "last_label_id")},
             "lower": self.lower.state_dict(),
-            "lower_buffer": self.lower_buffer.state_dict(),
             "higher_normalizer": self.higher_normalizer.state_dict(),
             "rng": self.rng.bit_generator.state,
         }
         if self.config.algo == "hier":
             state["higher_sac"] = self.higher_sac.state_dict()
-            state["higher_buffer"] = self.higher_buffer.state_dict()
         else:
             state["policy"] = self.policy.state_dict()
             state["policy_optimizer"] = self.policy_optimizer.state_dict()
@@ -389,12 +388,10 @@ class Trainer:
         for name, value in state["counters"].items():
             setattr(self, name, value)
         self.lower.load_state_dict(state["lower"])
-        self.lower_buffer.load_state_dict(state["lower_buffer"])
         self.higher_normalizer.load_state_dict(state["higher_normalizer"])
         self.rng.bit_generator.state = state["rng"]
         if self.config.algo == "hier":
             self.higher_sac.load_state_dict(state["higher_sac"])
-            self.higher_buffer.load_state_dict(state["higher_buffer"])
         else:
             self.policy.load_state_dict(state["policy"])
             self.policy_optimizer.load_state_dict(state["policy_optimizer"])
@@ -403,10 +400,28 @@ class Trainer:
         self.ingest_labels()
         self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
 
+    def buffers(self) -> dict[str, HERBuffer]:
+        return {"lower": self.lower_buffer, **({"higher": self.higher_buffer} if self.config.algo == "hier" else {})}
+
     def save(self, run_dir: Path) -> None:
-        tmp = run_dir / (CHECKPOINT + ".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, run_dir / CHECKPOINT)  # never leaves a half-written checkpoint
+        """Write the buffers, then the checkpoint; each file is replaced whole, never half-written."""
+        arrays = {f"{name}.{key}": np.asarray(value)
+                  for name, buffer in self.buffers().items() for key, value in buffer.state_dict().items()}
+        with open(run_dir / (REPLAY + ".tmp"), "wb") as handle:
+            np.savez(handle, **arrays)
+        os.replace(run_dir / (REPLAY + ".tmp"), run_dir / REPLAY)
+        torch.save(self.state_dict(), run_dir / (CHECKPOINT + ".tmp"))
+        os.replace(run_dir / (CHECKPOINT + ".tmp"), run_dir / CHECKPOINT)
+
+    def load_buffers(self, path: Path) -> None:
+        try:
+            with np.load(path, allow_pickle=False) as arrays:
+                for name, buffer in self.buffers().items():
+                    buffer.load_state_dict({key.split(".", 1)[1]: arrays[key] for key in arrays.files
+                                            if key.startswith(name + ".")})
+        except (OSError, ValueError, KeyError) as exc:
+            raise ConfigError(f"replay buffer {path} is unreadable ({type(exc).__name__}); move the run folder's "
+                              "checkpoint.pt and replay.npz away to start over, or pick a new --run-dir") from exc
 
     def write_status(self, run_dir: Path) -> None:
         """The figures the web app shows (``GET /api/stats``), after every episode."""
@@ -474,6 +489,7 @@ def train(config: TrainConfig, progress: bool = True) -> Trainer:
     trainer = Trainer(config, store)
     if checkpoint is not None:
         trainer.load_state_dict(checkpoint)
+        trainer.load_buffers(run_dir / REPLAY)
     metrics_path = run_dir / METRICS
     writer_file = metrics_path.open("a", newline="")
     writer: csv.DictWriter | None = None
