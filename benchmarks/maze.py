@@ -127,7 +127,7 @@ def plot(results: list[dict], path: Path) -> None:
     for result in results:
         curve = [row for row in result["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
         steps = [row["env_steps"] for row in curve]
-        success_ax.plot(steps, [row["eval_success_rate"] for row in curve], label=result["algo"])
+        success_ax.step(steps, [row["eval_success_rate"] for row in curve], where="post", label=result["algo"])
         distance_ax.plot([r["env_steps"] for r in result["curve"]], [r["subgoal_distance"] for r in result["curve"]],
                          label=result["algo"])
     success_ax.set(xlabel="env steps", ylabel="eval success rate (held-out mazes)", ylim=(0, 1), title="Four-room maze")

@@ -95,7 +95,8 @@ def main() -> None:
     buffer = HERBuffer(args.episodes, HORIZON, STATE, CONTEXT, GOAL, ACTION, config.replay_k, config.distance_threshold)
     for i in range(args.episodes):
         buffer.store_episode(*(data[k][i] for k in ("context", "state", "achieved", "goal", "action")))
-    obs = np.concatenate([data["state"][:, :-1].reshape(-1, STATE), np.repeat(data["context"], HORIZON, axis=0)], axis=1)
+    context = np.repeat(data["context"], HORIZON, axis=0)
+    obs = np.concatenate([data["state"][:, :-1].reshape(-1, STATE), context], axis=1)
     ours.update_normalizers(obs, data["goal"].reshape(-1, GOAL))
     sample_rng = np.random.default_rng(args.seed)
 
@@ -143,7 +144,8 @@ def main() -> None:
         f"action {ACTION}, {args.threads} threads, {args.rounds} rounds x {args.updates} updates, "
         f"load average {load_before:.2f} -> {load_after:.2f}"
     )
-    print(f"{'implementation':<28} {'median upd/s':>12} {'min':>8} {'max':>8} {'ms/upd':>8} {'vs sb3':>7} {'paired':>7}")
+    header = ["median upd/s", "min", "max", "ms/upd", "vs sb3", "paired"]
+    print(f"{'implementation':<28} " + " ".join(f"{h:>{max(len(h), 8)}}" for h in header))
     rows = []
     for name, values in rates.items():
         median = statistics.median(values)
@@ -152,7 +154,7 @@ def main() -> None:
         paired = statistics.median(v / s for v, s in zip(values, rates[sb3_name]))
         print(
             f"{name:<28} {median:>12.2f} {min(values):>8.2f} {max(values):>8.2f} {1e3 / median:>8.1f} "
-            f"{ratio:>6.2f}x {paired:>6.2f}x"
+            f"{ratio:>7.2f}x {paired:>7.2f}x"
         )
         rows.append(
             {

@@ -11,7 +11,15 @@ import torch
 
 from trainer.sac import EnsembleMLP, GoalSAC, HERBuffer, Normalizer, SACConfig, Transition, ensemble_min
 
-torch.set_num_threads(1)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: small nets run faster and reproducibly, and CI cores are shared."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def coded_episodes(n: int, horizon: int, context_dim: int = 3) -> list[dict[str, np.ndarray]]:
@@ -85,7 +93,8 @@ def test_her_buffer_is_a_ring_over_episodes() -> None:
     sampled = buffer.sample(500, np.random.default_rng(1)).obs[:, 0]
     assert set(np.unique(sampled).astype(int)) == {2, 3, 4}
     with pytest.raises(ValueError):
-        buffer.store_episode(np.zeros(3), np.zeros((horizon, 3)), np.zeros((horizon + 1, 3)), np.zeros((horizon, 3)), np.zeros((horizon, 2)))
+        short_state = np.zeros((horizon, 3))  # T entries where T + 1 are needed
+        buffer.store_episode(np.zeros(3), short_state, np.zeros((horizon + 1, 3)), np.zeros((horizon, 3)), np.zeros((horizon, 2)))
 
 
 def test_her_buffer_checkpoint_round_trip() -> None:
@@ -245,7 +254,8 @@ def small_agent(seed: int = 0) -> tuple[GoalSAC, HERBuffer]:
     agent = GoalSAC(6, 3, 4, SMALL, seed=seed)
     buffer = HERBuffer(8, 5, state_dim=3, context_dim=3, goal_dim=3, action_dim=4)
     for _ in range(8):
-        buffer.store_episode(rng.random(3), rng.normal(size=(6, 3)), rng.normal(size=(6, 3)), rng.normal(size=(5, 3)), rng.uniform(-1, 1, (5, 4)))
+        state, achieved = rng.normal(size=(6, 3)), rng.normal(size=(6, 3))
+        buffer.store_episode(rng.random(3), state, achieved, rng.normal(size=(5, 3)), rng.uniform(-1, 1, (5, 4)))
     agent.update_normalizers(rng.normal(size=(50, 6)), rng.normal(size=(50, 3)))
     for _ in range(3):
         agent.update(buffer.sample(32, rng))

@@ -23,7 +23,7 @@ class ConfigError(ValueError):
 class TrainConfig:
     env: str = "maze"
     """task: maze"""
-    algo: str = "dipper"
+    algo: str = "dipper-reparam"
     """higher-level learner: dipper (eq. 15), dipper-reparam (eq. 15 + a reparameterised V_L^k
     term), dipper-no-v (λ = 0) or hier (SAC on the environment reward)"""
     teacher: str = "scripted"

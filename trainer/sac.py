@@ -125,7 +125,11 @@ class Normalizer:
 
     def state_dict(self) -> dict[str, Any]:
         """Statistics as tensors (loadable with ``torch.load(weights_only=True)``)."""
-        return {"sum": torch.from_numpy(self.sum.copy()), "sumsq": torch.from_numpy(self.sumsq.copy()), "count": self.count}
+        return {
+            "sum": torch.from_numpy(self.sum.copy()),
+            "sumsq": torch.from_numpy(self.sumsq.copy()),
+            "count": self.count,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore the statistics saved by ``state_dict``."""
@@ -237,8 +241,10 @@ class EnsembleMLP(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
             bound = 1.0 / math.sqrt(fan_in)
-            self.weights.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound, generator=generator)))
-            self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound, generator=generator)))
+            weight = torch.empty(n, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
+            bias = torch.empty(n, 1, fan_out).uniform_(-bound, bound, generator=generator)
+            self.weights.append(nn.Parameter(weight))
+            self.biases.append(nn.Parameter(bias))
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
         """Inputs (B, d_1), ..., (B, d_k) with sum d_i = in_dim, concatenated -> (n, B, out_dim)."""
@@ -339,9 +345,10 @@ class GoalSAC:
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
         init_gen = torch.Generator().manual_seed(seed)
         c = config
+        critic_in = obs_dim + goal_dim + action_dim
         self.actor = EnsembleMLP(1, obs_dim + goal_dim, c.hidden, c.layers, 2 * action_dim, init_gen).to(self.device)
-        self.critic = EnsembleMLP(2, obs_dim + goal_dim + action_dim, c.hidden, c.layers, 1, init_gen).to(self.device)
-        self.critic_target = EnsembleMLP(2, obs_dim + goal_dim + action_dim, c.hidden, c.layers, 1, init_gen).to(self.device)
+        self.critic = EnsembleMLP(2, critic_in, c.hidden, c.layers, 1, init_gen).to(self.device)
+        self.critic_target = EnsembleMLP(2, critic_in, c.hidden, c.layers, 1, init_gen).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.lr_actor, fused=True)
