@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import csv
 import json
 import os
 import signal
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from _common import write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAINER_FLAGS = ["--torch-threads", "1"]  # the default trainer, leaving a core to the web app
@@ -128,10 +128,7 @@ def main() -> None:
         "non_201_answers": len(timings.get("errors", [])),
     }
     print(json.dumps(result))
-    with (args.out / "api.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(result))
-        writer.writeheader()
-        writer.writerow(result)
+    write_csv(args.out / "api.csv", [result])
 
 
 if __name__ == "__main__":

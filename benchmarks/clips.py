@@ -24,7 +24,6 @@ the table gives medians, min and max, and the ratio of medians to ``env.render()
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import statistics
 import sys
@@ -42,6 +41,7 @@ import trainer.envs  # noqa: E402,F401  (registers the maze)
 from db.schemas import Segment  # noqa: E402
 from trainer.clips import ClipRenderer  # noqa: E402
 from trainer.tasks import TASKS  # noqa: E402
+from _common import write_csv  # noqa: E402
 
 STEPS, K = 15, 15
 
@@ -140,12 +140,7 @@ def main() -> None:
     for row in rows:
         print(f"{row['implementation']:40} {row['median_frames_per_s']:>10} {row['min_frames_per_s']:>7} "
               f"{row['max_frames_per_s']:>7} {row['ratio_vs_env_render']:>6} {row['paired_ratio_vs_env_render']:>7}")
-    args.csv.parent.mkdir(parents=True, exist_ok=True)
-    with args.csv.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {args.csv}")
+    write_csv(args.csv, rows)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import psutil
+from _common import write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
 ALGOS = ("dipper", "dipper-reparam", "dipper-no-v", "hier")
@@ -109,10 +110,7 @@ def main() -> None:
             })
             print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
 
-    with (args.out / "maze.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=[k for k in results[0] if k != "curve"])
-        writer.writeheader()
-        writer.writerows({k: v for k, v in r.items() if k != "curve"} for r in results)
+    write_csv(args.out / "maze.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])
     plot(results, args.out / "maze.png")
     print(f"wrote {args.out / 'maze.csv'} and {args.out / 'maze.png'}")
 

@@ -11,6 +11,7 @@ resident memory after each stage.
 
 from __future__ import annotations
 
+import argparse
 import json
 import resource
 import tempfile
@@ -29,6 +30,7 @@ def peak_rss_gb() -> float:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as run_dir:
         config = TrainConfig(run_dir=run_dir)

@@ -17,7 +17,6 @@ load average, because on a shared machine other processes can slow both several-
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import statistics
 import sys
@@ -32,6 +31,7 @@ from stable_baselines3.common.logger import configure
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from trainer.sac import GoalSAC, HERBuffer, SACConfig, goal_reward  # noqa: E402
+from _common import write_csv
 
 STATE, CONTEXT, GOAL, ACTION, HORIZON = 3, 110, 3, 4, 225
 RESULTS = Path(__file__).resolve().parent / "results" / "sac_update.csv"
@@ -176,12 +176,7 @@ def main() -> None:
                 "torch": torch.__version__,
             }
         )
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with args.out.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    print(f"wrote {args.out}")
+    write_csv(args.out, rows)
 
 
 if __name__ == "__main__":
