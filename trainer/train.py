@@ -329,16 +329,13 @@ class Trainer:
                                         np.repeat(episode.subgoals, self.k, axis=0), episode.action)
         sample = self.lower_buffer.sample(len(episode.action), self.rng)
         self.lower.update_normalizers(sample.obs, sample.goal)
-        higher_obs = np.concatenate(
-            [episode.state[:: self.k][: self.higher_steps], np.broadcast_to(episode.context, (self.higher_steps, episode.context.shape[0]))], 1
-        )
-        self.higher_normalizer.update(np.concatenate([higher_obs, np.broadcast_to(episode.desired_goal, (self.higher_steps, episode.desired_goal.shape[0]))], 1))
-        if self.config.algo == "hier":
-            self.higher_buffer.store_episode(
-                episode.context, episode.state[:: self.k], episode.achieved[:: self.k],
-                np.broadcast_to(episode.desired_goal, (self.higher_steps, episode.desired_goal.shape[0])),
-                episode.higher_actions,
-            )
+        steps = self.higher_steps
+        context = np.broadcast_to(episode.context, (steps, episode.context.shape[0]))
+        goals = np.broadcast_to(episode.desired_goal, (steps, episode.desired_goal.shape[0]))
+        self.higher_normalizer.update(np.concatenate([episode.state[:: self.k][:steps], context, goals], 1))
+        if self.config.algo == "hier":  # higher-level transitions, one per subgoal, relabelled by HER too
+            self.higher_buffer.store_episode(episode.context, episode.state[:: self.k], episode.achieved[:: self.k],
+                                             goals, episode.higher_actions)
             sample = self.higher_buffer.sample(self.higher_steps, self.rng)
             self.higher_sac.update_normalizers(sample.obs, sample.goal)
 

@@ -1,0 +1,43 @@
+"""Each higher-level variant trains through Algorithm 1 on the real maze, with labels from the store."""
+
+import math
+
+import pytest
+import torch
+
+from db import Store
+from trainer.config import TrainConfig
+from trainer.sac import SACConfig
+from trainer.train import Trainer
+
+
+def tiny(algo: str, run_dir) -> TrainConfig:
+    return TrainConfig(
+        algo=algo, run_dir=str(run_dir), segment_length=5, feedback_every=1, pairs_per_feedback=3,
+        lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+        higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1,
+    )
+
+
+@pytest.mark.parametrize("algo", ["dipper", "dipper-reparam", "dipper-no-v"])
+def test_dpo_variants_learn_from_stored_labels(algo, tmp_path):
+    trainer = Trainer(tiny(algo, tmp_path), Store.for_run(tmp_path))
+    before = [p.detach().clone() for p in trainer.policy.parameters()]
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.store.counts() == {"segments": 6, "pairs": 6, "labels": 6}
+    assert len(trainer.preferences) + sum(l.p_left is None for l in trainer.store.label_records()) == 6
+    assert trainer.dpo_updates == 2 * trainer.config.higher_updates
+    assert trainer.sac_updates == 2 * trainer.config.n_batches
+    assert trainer.lam == (0.0 if algo == "dipper-no-v" else trainer.config.lam)
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters()))
+    assert math.isfinite(trainer.last_losses["higher_loss"])
+
+
+def test_hier_trains_its_higher_level_by_sac(tmp_path):
+    trainer = Trainer(tiny("hier", tmp_path), Store.for_run(tmp_path))
+    for _ in range(2):
+        trainer.train_episode()
+    assert len(trainer.higher_buffer) == 2
+    assert {"higher_critic_loss", "higher_actor_loss", "lower_critic_loss"} <= set(trainer.last_losses)
+    assert trainer.dpo_updates == 0
