@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 
 import trainer.envs  # noqa: E402,F401  (registers the maze)
 from db.schemas import Segment  # noqa: E402
-from trainer.clips import ClipRenderer  # noqa: E402
+from trainer.clips import ClipRenderer, random_rollout_segment  # noqa: E402
 from trainer.tasks import TASKS  # noqa: E402
 from _common import write_csv  # noqa: E402
 
@@ -47,23 +47,9 @@ STEPS, K = 15, 15
 
 
 def rollout_segment(seed: int) -> Segment:
-    env = TASKS["maze"].make().unwrapped
-    obs, _ = env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    states, achieved = [env.get_replay_state()], [obs["achieved_goal"]]
-    for _ in range(STEPS * K):
-        obs, *_ = env.step(rng.uniform(-1, 1, size=4))
-        states.append(env.get_replay_state())
-        achieved.append(obs["achieved_goal"])
-    env.close()
-    windows = np.arange(STEPS)[:, None] * K + np.arange(K + 1)
-    states, achieved = np.asarray(states, np.float32), np.asarray(achieved, np.float32)
-    return Segment(
-        env="maze", episode=0, start_step=0, desired_goal=obs["desired_goal"],
-        higher_obs=achieved[windows[:, 0]], subgoals=achieved[windows[:, -1]], achieved=achieved[windows],
-        replay_states=states[windows], step_rewards=np.zeros(STEPS, np.float32),
-        context=obs["observation"][3:].copy(), id=1,
-    )
+    segment = random_rollout_segment(seed, STEPS, K)
+    segment.id = 1
+    return segment
 
 
 def main() -> None:

@@ -23,34 +23,9 @@ STEPS, K = 4, 15  # 4 higher-level steps of 15: 61 distinct states, about 2 s at
 
 
 def rollout_segment(seed: int) -> Segment:
-    """A segment cut from a real rollout: reset with ``seed``, random actions, real replay states."""
-    from trainer.envs.maze import FourRoomMazeEnv
+    from trainer.clips import random_rollout_segment
 
-    env = FourRoomMazeEnv()
-    try:
-        obs, _ = env.reset(seed=seed)
-        rng = np.random.default_rng(seed)
-        states, achieved = [env.get_replay_state()], [obs["achieved_goal"]]
-        for _ in range(STEPS * K):
-            obs, *_ = env.step(rng.uniform(-1, 1, size=4))
-            states.append(env.get_replay_state())
-            achieved.append(obs["achieved_goal"])
-    finally:
-        env.close()
-    windows = np.arange(STEPS)[:, None] * K + np.arange(K + 1)
-    states, achieved = np.asarray(states, np.float32), np.asarray(achieved, np.float32)
-    return Segment(
-        env="maze",
-        episode=seed,
-        start_step=0,
-        desired_goal=obs["desired_goal"],
-        higher_obs=np.asarray(achieved[windows[:, 0]], np.float32),
-        subgoals=achieved[windows[:, -1]] + np.float32(0.01),
-        achieved=achieved[windows],
-        replay_states=states[windows],
-        step_rewards=np.zeros(STEPS, np.float32),
-        context=obs["observation"][3:].copy(),
-    )
+    return random_rollout_segment(seed, STEPS, K)
 
 
 def decode(path: Path) -> tuple[np.ndarray, dict]:

@@ -352,3 +352,30 @@ __all__ = [
     "ClipRenderer", "GOAL_RGBA", "HISTORY_LEGEND", "PAST_SUBGOAL_RGBA", "SUBGOAL_RGBA", "TRAIL_RGBA",
     "clip_timing", "frame_indices", "legend",
 ]
+
+
+def random_rollout_segment(seed: int, steps: int, k: int, env_name: str = "maze") -> Segment:
+    """A segment of ``steps`` higher-level steps of ``k`` random actions from a real rollout (reset with
+    ``seed``), with real replay states: something to render in tests and benchmarks."""
+    from trainer.tasks import TASKS
+
+    env = TASKS[env_name].make().unwrapped
+    try:
+        obs, _ = env.reset(seed=seed)
+        rng = np.random.default_rng(seed)
+        states, achieved = [env.get_replay_state()], [obs["achieved_goal"]]
+        for _ in range(steps * k):
+            obs, *_ = env.step(rng.uniform(-1, 1, size=4))
+            states.append(env.get_replay_state())
+            achieved.append(obs["achieved_goal"])
+    finally:
+        env.close()
+    windows = np.arange(steps)[:, None] * k + np.arange(k + 1)
+    states, achieved = np.asarray(states, np.float32), np.asarray(achieved, np.float32)
+    state_dims = obs["observation"].shape[0] - TASKS[env_name].context_dims
+    return Segment(
+        env=env_name, episode=seed, start_step=0, desired_goal=obs["desired_goal"],
+        higher_obs=achieved[windows[:, 0]], subgoals=achieved[windows[:, -1]] + np.float32(0.01),
+        achieved=achieved[windows], replay_states=states[windows], step_rewards=np.zeros(steps, np.float32),
+        context=obs["observation"][state_dims:].copy(),
+    )
