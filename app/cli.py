@@ -20,9 +20,8 @@ def train(config: Annotated[TrainConfig, tyro.conf.arg(name="")]) -> None:
     from trainer.train import train as run_training
 
     trainer = run_training(config)
-    row = trainer.metrics_row(0.0, 0)
-    print(json.dumps({"run_dir": config.run_dir, "env_steps": trainer.env_steps, "labels": row["labels"],
-                      "train_success_rate": row["train_success_rate"]}))
+    print(json.dumps({"run_dir": config.run_dir, "env_steps": trainer.env_steps,
+                      "labels": trainer.labels_seen, "episodes": trainer.episodes}))
 
 
 def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001 (the subcommand's name)
@@ -47,8 +46,10 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
     trainer = Trainer(config, Store.for_run(folder))
     trainer.load_state_dict(state)
     result = trainer.evaluate(episodes, seed)
+    labels = trainer.store.counts()["labels"]
+    trainer.store.close()
     print(json.dumps({"env": config.env, "algo": config.algo, "env_steps": trainer.env_steps,
-                      "labels": trainer.store.counts()["labels"], "seed": seed, **result}))
+                      "labels": labels, "seed": seed, **result}))
 
 
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)

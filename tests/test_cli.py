@@ -4,6 +4,7 @@ import csv
 import hashlib
 import json
 import sqlite3
+from contextlib import closing
 import subprocess
 import sys
 from pathlib import Path
@@ -47,7 +48,7 @@ def test_train_writes_metrics_checkpoint_and_labels(trained_run):
     assert [int(r["env_steps"]) for r in rows] == [225, 450]
     assert (trained_run / "checkpoint.pt").stat().st_size > 0
     assert int(rows[-1]["dpo_updates"]) > 0 and int(rows[-1]["sac_updates"]) == 20
-    with sqlite3.connect(trained_run / "dipper.db") as db:
+    with closing(sqlite3.connect(trained_run / "dipper.db")) as db:
         assert db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == 4
         labels = db.execute("SELECT annotator, preference FROM labels").fetchall()
     assert len(labels) == 4 and {a for a, _ in labels} == {"scripted-teacher"}
@@ -72,7 +73,7 @@ def test_rerun_resumes_from_the_checkpoint(trained_run):
     rows = metrics(trained_run)
     assert [int(r["env_steps"]) for r in rows] == [225, 450, 675]  # continued, not restarted
     assert int(rows[-1]["sac_updates"]) == 30
-    with sqlite3.connect(trained_run / "dipper.db") as db:
+    with closing(sqlite3.connect(trained_run / "dipper.db")) as db:
         assert db.execute("SELECT COUNT(*) FROM labels").fetchone()[0] == 6
 
 

@@ -6,6 +6,7 @@ import os
 import signal
 import socket
 import sqlite3
+from contextlib import closing
 import subprocess
 import sys
 import time
@@ -91,7 +92,7 @@ def test_serve_label_train_kill_and_resume(tmp_path):
     finally:
         kill_all(server)
 
-    with sqlite3.connect(run_dir / "dipper.db") as db:  # every acknowledged label survived kill -9
+    with closing(sqlite3.connect(run_dir / "dipper.db")) as db:  # every acknowledged label survived kill -9
         assert db.execute("SELECT COUNT(*) FROM labels WHERE annotator = 'bot'").fetchone()[0] == 6
 
     restarted_at = time.time()

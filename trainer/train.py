@@ -138,6 +138,7 @@ class Trainer:
         self.dpo_updates = 0
         self.labels_given = 0  # by the in-process teacher, counted against the budget
         self.last_label_id = 0
+        self.labels_seen = 0  # every label read from the store, "skip" included
         self.sent_pairs = False  # this process has sent no pairs yet
         # segments of the last feedback_every episodes; a segment may appear in several pairs
         self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_length * config.feedback_every)
@@ -264,6 +265,7 @@ class Trainer:
     def ingest_labels(self) -> int:
         """Fold every label stored since the last call into the DPO dataset ("skip" is dropped)."""
         labels = self.store.label_records(self.last_label_id)
+        self.labels_seen += len(labels)
         for label in labels:
             self.last_label_id = label.id
             if label.p_left is None:
@@ -369,7 +371,7 @@ class Trainer:
         state = {
             "config": self.config.to_dict(),
             "counters": {name: getattr(self, name) for name in
-                         ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given", "last_label_id")},
+                         ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given")},
             "lower": self.lower.state_dict(),
             "higher_normalizer": self.higher_normalizer.state_dict(),
             "rng": self.rng.bit_generator.state,
@@ -392,9 +394,7 @@ class Trainer:
         else:
             self.policy.load_state_dict(state["policy"])
             self.policy_optimizer.load_state_dict(state["policy_optimizer"])
-        # labels stored before the checkpoint are read again, so the DPO dataset is whole
-        self.last_label_id = 0
-        self.ingest_labels()
+        self.ingest_labels()  # every stored label, so the DPO dataset is whole again
         self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
 
     def buffers(self) -> dict[str, HERBuffer]:
@@ -519,4 +519,5 @@ def train(config: TrainConfig, progress: bool = True) -> Trainer:
                 trainer.save(run_dir)
     trainer.save(run_dir)
     writer_file.close()
+    store.close()  # the last connection folds the WAL back into dipper.db
     return trainer
