@@ -35,6 +35,7 @@ bench: $(BIN)/dipper
 	$(BIN)/python benchmarks/memory.py
 	$(BIN)/python benchmarks/clips.py
 	$(BIN)/python benchmarks/api.py
+	$(BIN)/python benchmarks/viewer.py
 	$(BIN)/python benchmarks/maze.py
 
 clean-venv:

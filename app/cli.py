@@ -53,16 +53,22 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
 
 
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
+ROLLOUT_QUEUE_SIZE = 2  # episodes in flight to the 3-D view; the trainer drops one when it is full
 
 
-def _train_in_background(config: TrainConfig) -> None:
-    """The trainer's own process (a core of its own, so the web app stays responsive)."""
+def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
+    """The trainer's own process (a core of its own, so the web app stays responsive).
+
+    With ``rollout_queue`` it sends an episode now and then to the 3-D view (never blocking).
+    """
+    from app.viewer import RolloutPublisher
     from trainer.train import train as run_training
 
-    run_training(config, progress=False)
+    run_training(config, progress=False, on_episode=None if rollout_queue is None else RolloutPublisher(rollout_queue))
 
 
-def _check_port_free(host: str, port: int, flag: str) -> None:
+def _port_busy(host: str, port: int) -> str | None:
+    """Why ``host:port`` cannot be listened on, or None when it can."""
     import socket
 
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
@@ -70,7 +76,29 @@ def _check_port_free(host: str, port: int, flag: str) -> None:
         try:
             probe.bind((host, port))
         except OSError as exc:
-            raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); pick another with {flag}") from None
+            return exc.strerror or str(exc)
+    return None
+
+
+def _check_port_free(host: str, port: int, flag: str) -> None:
+    reason = _port_busy(host, port)
+    if reason is not None:
+        raise ConfigError(f"cannot listen on {host}:{port} ({reason}); pick another with {flag}")
+
+
+def _start_view(env: str, host: str, port: int, run_dir: Path):
+    """The 3-D research view on ``port``, or None (said on stdout) when it cannot start."""
+    reason = _port_busy(host, port)
+    if reason is None:
+        from app.viewer.view import ResearchView, ViewerPortBusy
+
+        try:
+            return ResearchView(env, host=host, port=port, run_dir=run_dir)
+        except ViewerPortBusy:  # taken between the probe and viser's bind
+            reason = "taken while starting"
+    print(f"dipper: 3-D view not started: port {port} busy ({reason}); pick another with --viser-port; "
+          "the labelling page runs without it", flush=True)
+    return None
 
 
 def serve(
@@ -89,7 +117,7 @@ def serve(
         config: the training run (as `dipper train`; labels come from people, so --teacher none).
         host: address to bind (127.0.0.1: this machine only).
         port: port of the labelling page and the REST API.
-        viser_port: port of the 3-D research view (issue 4; not started yet).
+        viser_port: port of the 3-D research view (viser): live rollouts, pairs in 3-D.
     """
     import multiprocessing
 
@@ -107,18 +135,28 @@ def serve(
         settings = Settings.from_env(run_dir=run_dir)
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None
-    trainer = multiprocessing.get_context("spawn").Process(target=_train_in_background, args=(config,), daemon=True)
+    spawn = multiprocessing.get_context("spawn")
+    rollout_queue = spawn.Queue(maxsize=ROLLOUT_QUEUE_SIZE)
+    trainer = spawn.Process(target=_train_in_background, args=(config, rollout_queue), daemon=True)
     trainer.start()
     page = f"http://{host}:{port}/"
     print(f"dipper: labelling page {page}   API docs {page}docs   run folder {run_dir}", flush=True)
     if settings.admin_token_generated:
         print(f"dipper: admin token for GET /api/labels/export: {settings.admin_token}", flush=True)
-    print(f"dipper: the 3-D view (viser, port {viser_port}) is not built yet (issue 4)", flush=True)
+    view = _start_view(config.env, host, viser_port, run_dir)
+    if view is not None:
+        view.attach(rollout_queue)
+        print(f"dipper: 3-D research view {view.url()} (the page's \"open in 3D\" shows a pair there)", flush=True)
+    app = create_app(settings)
+    app.state.viewer = view
     try:
-        uvicorn.run(create_app(settings), host=host, port=port, log_level="warning")
+        # one worker process: the leases live in its memory (db/pair_queue.py); no access log per request
+        uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
     finally:
         trainer.terminate()
         trainer.join(timeout=10)
+        if view is not None:
+            view.stop()
 
 
 def label(
@@ -182,6 +220,26 @@ def export(run_dir: str, out: str | None = None) -> None:
         Path(out).write_text(text)
 
 
+def demo(env: str, out: str | None = None, seed: int = 0) -> None:
+    """Record the task's scripted demonstration (one succeeding episode) to an .npz file.
+
+    The trainer records the same one (seed 0) itself at start; this writes it to look at or reuse.
+
+    Args:
+        env: task with a demonstration: push, pick_and_place or kitchen.
+        out: file to write (default runs/demo__{env}__{seed}.npz).
+        seed: reset seed of the demonstrated episode.
+    """
+    from trainer.demos import record_demo
+
+    if seed < 0:
+        raise ConfigError(f"--seed must be >= 0; got {seed}")
+    demonstration = record_demo(env, seed)
+    path = demonstration.save(out or f"runs/demo__{env}__{seed}.npz")
+    print(json.dumps({"env": env, "seed": seed, "out": str(path), "steps": len(demonstration.action),
+                      "success": demonstration.success}))
+
+
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "train": train,
@@ -189,6 +247,7 @@ def main(argv: list[str] | None = None) -> None:
         "serve": serve,
         "label": label,
         "export": export,
+        "demo": demo,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="dipper")

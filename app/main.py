@@ -4,8 +4,11 @@
 
 The app holds one ``Store`` (closed when the app shuts down) and, with ``Settings.render_clips``,
 one ``ClipWorker`` thread (started and stopped with the app) that renders clips ahead and on
-demand. Endpoints are plain ``def`` functions, run in FastAPI's thread pool, because the store is
-synchronous SQLAlchemy.
+demand. Most endpoints are plain ``def`` functions, run in FastAPI's thread pool, because the store
+is synchronous SQLAlchemy. The two an annotator calls per label are ``async``: ``GET
+/api/pairs/next`` answers from the store's in-memory leases, and ``POST /api/labels`` awaits the
+store's group-commit writer thread. Run one worker process per store (uvicorn's default): the
+leases live in that process's memory (``db/pair_queue.py``).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from importlib.metadata import PackageNotFoundError, version
 from fastapi import FastAPI
 
 from app.api.errors import BodySizeLimit, install_error_handlers
-from app.api.routes import annotators, clips, events, health, labels, legend, pairs, segments, stats
+from app.api.routes import annotators, clips, events, health, labels, legend, pairs, segments, stats, viewer
 from app.clip_worker import ClipWorker
 from app.frontend import mount_frontend
 from app.settings import Settings, SettingsError
@@ -44,6 +47,7 @@ TAGS = [
     {"name": "segments", "description": "what a segment holds"},
     {"name": "clips", "description": "rendered clips of segments"},
     {"name": "stats", "description": "labelling and training progress"},
+    {"name": "viewer", "description": "the 3-D research view (viser), when `dipper serve` runs one"},
 ]
 
 
@@ -86,9 +90,10 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
     app.state.store = store
     app.state.clip_worker = worker  # None when settings.render_clips is off
     app.state.clock = clock
+    app.state.viewer = None  # dipper serve sets its ResearchView here
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    for module in (health, pairs, labels, segments, clips, stats, annotators, legend, events):
+    for module in (health, pairs, labels, segments, clips, stats, annotators, legend, events, viewer):
         app.include_router(module.router)
     mount_frontend(app)  # the labelling page at / and /static/
     return app

@@ -1,15 +1,15 @@
-"""Frames/s of the clip renderer beside the maze env's own ``render()``, on the same states.
+"""Frames/s of the clip renderer beside a task env's own ``render()``, on the same states.
 
-One real rollout of the maze (15 higher-level steps of k = 15, as training cuts segments) gives a
-segment; the clip renderer shows up to 90 of its 226 states (3 s at 30 fps). Each round renders
-exactly those states with
+One random rollout of the task (``--env``, the maze by default; ``--steps`` higher-level steps of
+its k, 15 x 15 as the maze's training cuts segments) gives a segment; the clip renderer shows up to
+90 of its states (3 s at 30 fps). Each round renders exactly those states with
 
 * ``env.render()``: the env made with ``render_mode="rgb_array"`` (MuJoCo's default quality:
   4x multisampling, 4096 shadow map), after ``set_replay_state`` of each state;
 * ``ClipRenderer.render_frames``: the same states, installed the same way, plus its markers
   (no multisampling, shadows, reflections or skybox; coarse marker spheres; the arm hidden);
 * the same with ``see_through="translucent"``: the arm drawn translucent as ``env.render()`` does
-  (the like-for-like picture);
+  (the like-for-like picture; only for envs with ``_see_through`` geoms, the maze);
 * ``ClipRenderer.render_segment``: the whole clip, frames plus H.264 encoding (libx264 through
   ffmpeg, a separate process), counted in frames/s of the clip.
 
@@ -19,6 +19,8 @@ the table gives medians, min and max, and the ratio of medians to ``env.render()
 
     python benchmarks/clips.py                  # 256x256, 7 rounds
     python benchmarks/clips.py --rounds 3 --width 320 --height 240
+    python benchmarks/clips.py --env kitchen --steps 2 --rounds 3 --width 128 --height 128 \
+        --csv benchmarks/results/clips_kitchen.csv   # 31 states; env.render() is ~1 frame/s here
 """
 
 from __future__ import annotations
@@ -43,17 +45,18 @@ from trainer.clips import ClipRenderer, random_rollout_segment  # noqa: E402
 from trainer.tasks import TASKS  # noqa: E402
 from _common import write_csv  # noqa: E402
 
-STEPS, K = 15, 15
 
 
-def rollout_segment(seed: int) -> Segment:
-    segment = random_rollout_segment(seed, STEPS, K)
+def rollout_segment(env_name: str, seed: int, steps: int) -> Segment:
+    segment = random_rollout_segment(seed, steps, TASKS[env_name].subgoal_period, env_name)
     segment.id = 1
     return segment
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", choices=sorted(TASKS), default="maze")
+    parser.add_argument("--steps", type=int, default=15, help="higher-level steps in the segment")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--width", type=int, default=256)
     parser.add_argument("--height", type=int, default=256)
@@ -61,12 +64,12 @@ def main() -> None:
     parser.add_argument("--csv", type=Path, default=ROOT / "benchmarks" / "results" / "clips.csv")
     args = parser.parse_args()
 
-    segment = rollout_segment(args.seed)
+    segment = rollout_segment(args.env, args.seed, args.steps)
     clip = ClipRenderer(width=args.width, height=args.height)
     translucent = ClipRenderer(width=args.width, height=args.height, see_through="translucent")
     indices, fps = clip.timing(segment.num_steps, segment.replay_states.shape[1] - 1)
     states = [segment.replay_states[t, j].astype(np.float64) for t, j in indices]
-    env = TASKS["maze"].make(render_mode="rgb_array", width=args.width, height=args.height).unwrapped
+    env = TASKS[args.env].make(render_mode="rgb_array", width=args.width, height=args.height).unwrapped
 
     def env_render() -> int:
         for state in states:
@@ -87,6 +90,8 @@ def main() -> None:
     runs = {"env.render() (gymnasium rgb_array)": env_render, "ClipRenderer frames": clip_frames,
             "ClipRenderer frames, translucent arm": translucent_frames,
             "ClipRenderer clip (frames + H.264)": clip_mp4}
+    if not getattr(env, "_see_through", ()):
+        del runs["ClipRenderer frames, translucent arm"]  # nothing to make translucent
     for run in runs.values():  # warm-up: contexts, shader compiles, ffmpeg start
         run()
     load_before = os.getloadavg()[0]
@@ -107,7 +112,7 @@ def main() -> None:
     for name, values in rates.items():
         paired = statistics.median(v / b for v, b in zip(values, rates[baseline_name]))
         rows.append({
-            "implementation": name, "width": args.width, "height": args.height, "frames": len(states),
+            "env": args.env, "implementation": name, "width": args.width, "height": args.height, "frames": len(states),
             "clip_fps": fps, "rounds": args.rounds, "median_frames_per_s": round(statistics.median(values), 1),
             "min_frames_per_s": round(min(values), 1), "max_frames_per_s": round(max(values), 1),
             "ratio_vs_env_render": round(statistics.median(values) / baseline, 2),
@@ -117,7 +122,8 @@ def main() -> None:
             "mujoco_gl": os.environ.get("MUJOCO_GL"),
         })
 
-    print(f"{len(states)} states of a {STEPS}x{K} maze segment at {args.width}x{args.height}, "
+    print(f"{len(states)} states of a {args.steps}x{TASKS[args.env].subgoal_period} {args.env} segment at "
+          f"{args.width}x{args.height}, "
           f"{args.rounds} interleaved rounds, MUJOCO_GL={os.environ.get('MUJOCO_GL')}, "
           f"load average {load_before:.1f} -> {load_after:.1f}")
     header = f"{'implementation':40} {'median f/s':>10} {'min':>7} {'max':>7} {'ratio':>6} {'paired':>7}"

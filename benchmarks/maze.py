@@ -38,9 +38,13 @@ def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[st
 
 
 def watch(processes: dict[str, subprocess.Popen], peaks: dict[str, float], started: dict[str, float],
-          finished: dict[str, float]) -> None:
+          finished: dict[str, float], deadline_s: float | None = None) -> None:
+    """Wait for the runs, recording peak RSS; a run still going after ``deadline_s`` is stopped
+    (SIGTERM: its last checkpoint, written whole, is what gets evaluated)."""
     while any(p.poll() is None for p in processes.values()):
         for algo, process in processes.items():
+            if process.poll() is None and deadline_s is not None and time.perf_counter() - started[algo] > deadline_s:
+                process.terminate()
             if process.poll() is None:
                 try:
                     peaks[algo] = max(peaks.get(algo, 0.0), psutil.Process(process.pid).memory_info().rss / 2**30)

@@ -9,7 +9,6 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
-    Index,
     Integer,
     LargeBinary,
     String,
@@ -63,19 +62,3 @@ class LabelRow(Base):
     shown_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     answered_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
-
-class PairLeaseRow(Base):
-    """A pair shown to one annotator: when it was shown and until when nobody else gets it.
-
-    The row lives until that annotator labels the pair (its ``shown_at`` becomes the label's), so an
-    expired lease still remembers when the pair was first put on screen. Created by ``create_all``
-    on an existing run database, so older ``dipper.db`` files gain it without a migration.
-    """
-
-    __tablename__ = "pair_leases"
-    __table_args__ = (Index("lease_by_annotator", "annotator", "leased_until"),)
-
-    pair_id: Mapped[int] = mapped_column(ForeignKey("pairs.id"), primary_key=True)
-    annotator: Mapped[str] = mapped_column(String(128), primary_key=True)
-    shown_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
-    leased_until: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))

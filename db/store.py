@@ -3,8 +3,9 @@
 SQLite runs in WAL mode with ``synchronous=FULL``: a label that was acknowledged survives a
 ``kill -9`` of every process, and the trainer can read while the web app writes.
 
-The web app hands pairs out with ``next_pair`` (a lease per pair and annotator, see its docstring)
-and stores answers with ``add_label``, which takes ``shown_at`` from that lease.
+The web app hands pairs out with ``next_pair`` (leases kept in memory, see ``db/pair_queue.py``)
+and stores answers with ``add_label`` or ``submit_label`` (group commit on one writer thread, see
+``db/label_writer.py``), which take ``shown_at`` from that lease.
 """
 
 from __future__ import annotations
@@ -13,26 +14,28 @@ import dataclasses
 import datetime as dt
 import os
 import threading
+import time
 from collections.abc import Iterable, Sequence
+from concurrent.futures import Future
 from pathlib import Path
 
-from sqlalchemy import create_engine, event, exists, func, select, update
+from sqlalchemy import bindparam, create_engine, event, exists, func, select
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import sessionmaker
 
-from db.models import Base, LabelRow, PairLeaseRow, PairRow, SegmentRow, utcnow
+from db.label_writer import LABELS, DuplicateLabelError, LabelWriter, UnknownPairError
+from db.models import Base, PairRow, SegmentRow, utcnow
+from db.pair_queue import Lease, PairQueue
 from db.schemas import Segment, preference_probability
 
 DATABASE_FILE = "dipper.db"
+PAIRS = PairRow.__table__
+READ_EVERY_SECONDS = 0.05  # how stale next_pair may be about pairs and labels other processes store
 
-
-class UnknownPairError(LookupError):
-    """The pair id does not exist in the store."""
-
-
-class DuplicateLabelError(ValueError):
-    """This annotator already labelled this pair."""
+_PAIRS_AFTER = (select(PAIRS.c.id, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
+                .where(PAIRS.c.id > bindparam("after")).order_by(PAIRS.c.id))
+_LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
+                 .where(LABELS.c.id > bindparam("after")).order_by(LABELS.c.id))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,18 +51,6 @@ class LabelRecord:
     answered_at: dt.datetime
     segment_1_id: int  # shown on the left
     segment_2_id: int  # shown on the right
-
-
-@dataclasses.dataclass(frozen=True)
-class Lease:
-    """A pair handed to one annotator by ``Store.next_pair`` (times are timezone-aware UTC)."""
-
-    pair_id: int
-    segment_1_id: int  # shown on the left
-    segment_2_id: int  # shown on the right
-    annotator: str
-    shown_at: dt.datetime
-    leased_until: dt.datetime
 
 
 def as_utc(moment: dt.datetime) -> dt.datetime:
@@ -98,17 +89,18 @@ class Store:
         self.engine = _make_engine(url)
         Base.metadata.create_all(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
-        self._is_sqlite = self.engine.dialect.name == "sqlite"
-        # Serialises this process's label writes and lease hand-outs: threads queue on a lock
-        # instead of on SQLite's busy handler, whose back-off sleeps (up to 100 ms) would dominate
-        # the request latency of concurrent labellers. Other processes still serialise on SQLite.
-        self._write_lock = threading.Lock()
+        self._queue = PairQueue()  # this process's leases and hand-out order
+        self._queue_lock = threading.Lock()  # request threads and the writer thread share the queue
+        self._read_at = -float("inf")  # time.monotonic() of the queue's last read of the store
+        self._writer = LabelWriter(self.engine, on_commit=self._labels_committed)
 
     @classmethod
     def for_run(cls, run_dir: str | os.PathLike) -> "Store":
         return cls(database_url_for(run_dir))
 
     def close(self) -> None:
+        """Commit the labels still queued, then close every connection."""
+        self._writer.close()
         self.engine.dispose()
 
     # -- segments -------------------------------------------------------------------------------
@@ -169,35 +161,41 @@ class Store:
         shown_at: dt.datetime | None = None,
         answered_at: dt.datetime | None = None,
     ) -> int:
-        """Store one answer; raises ``UnknownPairError`` or ``DuplicateLabelError`` and stores nothing.
+        """Store one answer and return its id once it is durable; raises ``UnknownPairError`` or
+        ``DuplicateLabelError`` and stores nothing. See ``submit_label``."""
+        return self.submit_label(pair_id, annotator, preference, shown_at, answered_at).result()
+
+    def submit_label(
+        self,
+        pair_id: int,
+        annotator: str,
+        preference: str,
+        shown_at: dt.datetime | None = None,
+        answered_at: dt.datetime | None = None,
+    ) -> Future:
+        """Queue one answer for the writer thread; the future gives the label id once it is committed.
 
         Without ``shown_at``, the time ``next_pair`` first showed this pair to this annotator is
-        used (None if it never did); the annotator's lease on the pair ends with the label.
+        used (None if it never did); the annotator's lease on the pair ends with the label. An
+        unknown preference raises ``ValueError`` here; an unknown pair or a second answer of the
+        same annotator fails the future (``UnknownPairError``, ``DuplicateLabelError``).
         """
         p_left = preference_probability(preference)
-        answered_at = as_utc(answered_at) if answered_at is not None else utcnow()
-        try:
-            with self._write_lock, self._sessions.begin() as session:
-                if session.get(PairRow, pair_id) is None:
-                    raise UnknownPairError(f"pair {pair_id} does not exist")
-                lease = session.get(PairLeaseRow, (pair_id, annotator))
-                if shown_at is None and lease is not None:
-                    shown_at = lease.shown_at
-                row = LabelRow(
-                    pair_id=pair_id,
-                    annotator=annotator,
-                    preference=preference,
-                    p_left=p_left,
-                    shown_at=as_utc(shown_at) if shown_at is not None else None,
-                    answered_at=answered_at,
-                )
-                session.add(row)
-                session.flush()
-                if lease is not None:
-                    session.delete(lease)
-                return row.id
-        except IntegrityError as exc:
-            raise DuplicateLabelError(f"annotator {annotator!r} already labelled pair {pair_id}") from exc
+        if shown_at is None:
+            with self._queue_lock:
+                shown_at = self._queue.shown_at(pair_id, annotator)
+        return self._writer.submit({
+            "pair_id": pair_id,
+            "annotator": annotator,
+            "preference": preference,
+            "p_left": p_left,
+            "shown_at": as_utc(shown_at) if shown_at is not None else None,
+            "answered_at": as_utc(answered_at) if answered_at is not None else utcnow(),
+        })
+
+    def _labels_committed(self, rows: list[dict]) -> None:
+        with self._queue_lock:
+            self._queue.add_labels((row["pair_id"], row["annotator"]) for row in rows)
 
     # -- handing pairs out ------------------------------------------------------------------------
     def next_pair(
@@ -205,7 +203,7 @@ class Store:
     ) -> Lease | None:
         """Lease the next pair to show ``annotator``, or None when no pair is ready for them.
 
-        In order of preference, in one transaction:
+        In order of preference:
 
         1. the pair this annotator already holds an unexpired lease on (a reload shows the same
            pair; the lease is renewed, ``shown_at`` stays the first showing);
@@ -215,103 +213,74 @@ class Store:
         Never a pair this annotator labelled, and never a pair leased to someone else until that
         lease expires (even when nothing else is left: the caller then gets None and asks again
         later, so two annotators never label the same pair at the same time by accident). The
-        lease lasts ``lease_seconds`` from ``now``.
+        lease lasts ``lease_seconds`` from ``now``. Leases are kept in this object's memory and
+        nothing is written. The pairs and labels other processes stored are read (only those since
+        the last read) at most every ``READ_EVERY_SECONDS``, and whenever nothing known is left.
         """
         now = as_utc(now) if now is not None else utcnow()
-        until = now + dt.timedelta(seconds=lease_seconds)
-        labelled_by_annotator = exists().where(LabelRow.pair_id == PairRow.id, LabelRow.annotator == annotator)
-        labelled_by_anyone = exists().where(LabelRow.pair_id == PairRow.id)
-        leased_to_another = exists().where(
-            PairLeaseRow.pair_id == PairRow.id,
-            PairLeaseRow.annotator != annotator,
-            PairLeaseRow.leased_until > now,
-        )
-        columns = select(PairRow.id, PairRow.segment_1_id, PairRow.segment_2_id)
-        with self._write_lock, self._sessions.begin() as session:
-            # The first statement writes, so SQLite takes its write lock before anything is read:
-            # two processes handing out pairs at once cannot both pick the same pair.
-            session.execute(
-                update(PairLeaseRow)
-                .where(PairLeaseRow.annotator == annotator, PairLeaseRow.leased_until > now)
-                .values(leased_until=until)
-                .execution_options(synchronize_session=False)
-            )
-            held = session.execute(
-                select(PairRow.id, PairRow.segment_1_id, PairRow.segment_2_id, PairLeaseRow.shown_at)
-                .join(PairLeaseRow, PairLeaseRow.pair_id == PairRow.id)
-                .where(PairLeaseRow.annotator == annotator, PairLeaseRow.leased_until > now)
-                .order_by(PairRow.id)
-                .limit(1)
-            ).first()
-            if held is not None:
-                pair_id, first, second, shown_at = held
-                return Lease(pair_id, first, second, annotator, as_utc(shown_at), until)
-            found = None
-            for unlabelled in (~labelled_by_anyone, ~labelled_by_annotator):
-                query = columns.where(unlabelled, ~leased_to_another).order_by(PairRow.id).limit(1)
-                if not self._is_sqlite:  # other databases: concurrent transactions skip a row being leased
-                    query = query.with_for_update(skip_locked=True, of=PairRow)
-                found = session.execute(query).first()
-                if found is not None:
-                    break
-            if found is None:
-                return None
-            pair_id, first, second = found
-            lease = session.get(PairLeaseRow, (pair_id, annotator))  # an expired lease of this annotator
-            if lease is None:
-                session.add(PairLeaseRow(pair_id=pair_id, annotator=annotator, shown_at=now, leased_until=until))
-            else:
-                lease.shown_at, lease.leased_until = now, until
-            return Lease(pair_id, first, second, annotator, now, until)
+        with self._queue_lock:
+            fresh = time.monotonic() - self._read_at < READ_EVERY_SECONDS
+            if not fresh:
+                self._read_new_pairs_and_labels()
+            lease = self._queue.next_pair(annotator, now, lease_seconds)
+            if lease is None and fresh:  # nothing for them among the pairs known: look for newer ones
+                self._read_new_pairs_and_labels()
+                lease = self._queue.next_pair(annotator, now, lease_seconds)
+            return lease
+
+    def _read_new_pairs_and_labels(self) -> None:
+        """Tell the queue of the pairs and labels any process stored since the last read."""
+        queue = self._queue
+        with self.engine.connect() as connection:  # one read transaction: labels never precede their pair
+            pairs = connection.execute(_PAIRS_AFTER, {"after": queue.last_pair_id}).all()
+            labels = connection.execute(_LABELS_AFTER, {"after": queue.last_label_id}).all()
+        queue.add_pairs(pairs)
+        queue.add_labels((pair_id, annotator) for _, pair_id, annotator in labels)
+        if labels:
+            queue.last_label_id = labels[-1].id
+        self._read_at = time.monotonic()
 
     def queue_counts(self, now: dt.datetime | None = None) -> dict[str, int]:
         """``pairs_ready``: pairs nobody has labelled yet; ``pairs_leased``: pairs on someone's screen now."""
         now = as_utc(now) if now is not None else utcnow()
-        unlabelled = ~exists().where(LabelRow.pair_id == PairRow.id)
-        with self._sessions() as session:
-            return {
-                "pairs_ready": session.scalar(select(func.count()).select_from(PairRow).where(unlabelled)) or 0,
-                "pairs_leased": session.scalar(
-                    select(func.count(func.distinct(PairLeaseRow.pair_id))).where(PairLeaseRow.leased_until > now)
-                ) or 0,
-            }
+        unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id)
+        with self.engine.connect() as connection:
+            ready = connection.execute(select(func.count()).select_from(PAIRS).where(unlabelled)).scalar_one()
+        with self._queue_lock:
+            return {"pairs_ready": ready, "pairs_leased": self._queue.leased(now)}
 
     def label_records(self, after: int = 0, limit: int | None = None) -> list[LabelRecord]:
         """Labels with id > ``after``, oldest first, at most ``limit``, with times and segment ids."""
         query = (
-            select(LabelRow, PairRow)
-            .join(PairRow, LabelRow.pair_id == PairRow.id)
-            .where(LabelRow.id > after)
-            .order_by(LabelRow.id)
+            select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator, LABELS.c.preference, LABELS.c.p_left,
+                   LABELS.c.shown_at, LABELS.c.answered_at, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
+            .join(PAIRS, LABELS.c.pair_id == PAIRS.c.id)
+            .where(LABELS.c.id > after)
+            .order_by(LABELS.c.id)
             .limit(limit)
         )
-        with self._sessions() as session:
-            return [
-                LabelRecord(
-                    id=label.id,
-                    pair_id=label.pair_id,
-                    annotator=label.annotator,
-                    preference=label.preference,
-                    p_left=label.p_left,
-                    shown_at=as_utc(label.shown_at) if label.shown_at is not None else None,
-                    answered_at=as_utc(label.answered_at),
-                    segment_1_id=pair.segment_1_id,
-                    segment_2_id=pair.segment_2_id,
-                )
-                for label, pair in session.execute(query)
-            ]
+        with self.engine.connect() as connection:
+            rows = connection.execute(query).all()
+        return [
+            LabelRecord(**{
+                **row._asdict(),
+                "shown_at": as_utc(row.shown_at) if row.shown_at is not None else None,
+                "answered_at": as_utc(row.answered_at),
+            })
+            for row in rows
+        ]
 
     def label_count(self, annotator: str) -> int:
         """How many labels ``annotator`` has given."""
         with self._sessions() as session:
-            return session.scalar(select(func.count()).select_from(LabelRow).where(LabelRow.annotator == annotator)) or 0
+            return session.scalar(select(func.count()).select_from(LABELS).where(LABELS.c.annotator == annotator)) or 0
 
     def counts(self) -> dict[str, int]:
         with self._sessions() as session:
             return {
                 "segments": session.scalar(select(func.count()).select_from(SegmentRow)) or 0,
                 "pairs": session.scalar(select(func.count()).select_from(PairRow)) or 0,
-                "labels": session.scalar(select(func.count()).select_from(LabelRow)) or 0,
+                "labels": session.scalar(select(func.count()).select_from(LABELS)) or 0,
             }
 
 

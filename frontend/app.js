@@ -1,6 +1,6 @@
 // The labelling page: show a pair of clips in sync, send the annotator's answer, load the next pair.
 // Talks to the API only: GET /api/pairs/next, POST /api/labels, GET /api/stats, /api/annotators/stats,
-// /api/legend and the server-sent events of /api/events.
+// /api/legend, the server-sent events of /api/events, and /api/viewer for the 3-D view's link.
 "use strict";
 
 const NAME_KEY = "dipper.annotator";
@@ -170,6 +170,7 @@ $("replay").addEventListener("click", replay);
 function setAnswering(enabled) {
   for (const button of document.querySelectorAll(".answer")) button.disabled = !enabled;
   $("replay").disabled = !enabled;
+  $("open-3d").classList.toggle("disabled", !enabled);
 }
 
 function showPair(pair) {
@@ -362,11 +363,36 @@ async function loadLegend() {
   }
 }
 
+// ---- the 3-D view (viser, on its own port): "open in 3D" shows the current pair there ---------
+async function linkViewer() {
+  try {
+    const response = await fetch("/api/viewer");
+    if (!response.ok) return;
+    const viewer = await response.json();
+    if (!viewer.running) return;
+    const link = $("open-3d");
+    link.href = `${window.location.protocol}//${window.location.hostname}:${viewer.port}/`;
+    link.hidden = false;
+  } catch (_) { /* no 3-D view: the link stays hidden */ }
+}
+
+$("open-3d").addEventListener("click", (event) => {
+  // The link opens the view in a new tab; the POST tells the view (every open tab) to show the pair.
+  if (!state.pair) {
+    event.preventDefault();
+    return;
+  }
+  fetch(`/api/viewer/pairs/${state.pair.pair_id}`, { method: "POST", keepalive: true }).then(async (response) => {
+    if (!response.ok) showError(await apiError(response));
+  }).catch((err) => showError(`cannot reach the 3-D view: ${err.message}`));
+});
+
 // ---- start ----------------------------------------------------------------------------------
 function start() {
   setAnswering(false);
   setSpeed(Number(localStorage.getItem(SPEED_KEY)) || 1);
   loadLegend();
+  linkViewer();
   refreshStats();
   listenForEvents();
   const fromUrl = (new URLSearchParams(window.location.search).get("annotator") || "").trim();

@@ -13,7 +13,7 @@ import pytest
 from db import Segment, Store
 
 ADMIN_TOKEN = "test-admin-token"
-TABLES = ("segments", "pairs", "labels", "pair_leases")
+TABLES = ("segments", "pairs", "labels")
 
 
 def build_segment(rng: np.random.Generator, steps: int = 3, k: int = 4) -> Segment:

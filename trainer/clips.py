@@ -34,6 +34,8 @@ Speed. Mesa's software rasteriser spends most of its time on multisampling, shad
 large translucent geoms, so the renderer's own env (a private model) turns them off
 (``vis.quality.offsamples = 0``, ``shadowsize = 0``, the scene flags for shadows, reflections and
 the skybox, the hidden arm) and draws its marker spheres coarse; the gripper trail is GL lines.
+An env with a ``use_clip_geometry()`` method swaps in cheaper meshes there (the Franka kitchen
+draws the arm with its 2,300-face collision meshes instead of 134,000 visual faces).
 ``benchmarks/clips.py`` compares it with the env's ``render()``.
 
 Threads. A ``ClipRenderer`` owns an OpenGL context, which is bound to the thread that made it and
@@ -292,6 +294,8 @@ class ClipRenderer:
             if self.see_through == "hide":  # alpha 0: update_scene leaves them out altogether
                 hidden = sorted(getattr(env, "_see_through", ()))
                 env.model.geom_rgba[hidden, 3] = 0.0
+            if hasattr(env, "use_clip_geometry"):  # the env's cheaper stand-in meshes (the kitchen's arm)
+                env.use_clip_geometry()
             env.model.vis.global_.offwidth = max(env.model.vis.global_.offwidth, self.width)
             env.model.vis.global_.offheight = max(env.model.vis.global_.offheight, self.height)
             renderer = trainer.gl.make_renderer(env.model, self.height, self.width)
@@ -365,7 +369,7 @@ def random_rollout_segment(seed: int, steps: int, k: int, env_name: str = "maze"
         rng = np.random.default_rng(seed)
         states, achieved = [env.get_replay_state()], [obs["achieved_goal"]]
         for _ in range(steps * k):
-            obs, *_ = env.step(rng.uniform(-1, 1, size=4))
+            obs, *_ = env.step(rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32))
             states.append(env.get_replay_state())
             achieved.append(obs["achieved_goal"])
     finally:

@@ -22,7 +22,7 @@ class ConfigError(ValueError):
 @dataclasses.dataclass
 class TrainConfig:
     env: str = "maze"
-    """task: maze"""
+    """task: maze, push, pick_and_place or kitchen (trainer.tasks.TASKS)"""
     algo: str = "dipper-reparam"
     """higher-level learner: dipper (eq. 15), dipper-reparam (eq. 15 + a reparameterised V_L^k
     term), dipper-no-v (λ = 0) or hier (SAC on the environment reward)"""
@@ -127,6 +127,10 @@ class TrainConfig:
 
     def check_same_experiment(self, saved: dict) -> None:
         """A run folder belongs to one experiment; refuse to mix configs in it."""
+        try:  # fields added since the folder was made take their defaults
+            saved = json.loads(json.dumps(self.from_dict(saved).to_dict()))
+        except (TypeError, KeyError):  # a field this version does not know: compared as saved, so it differs
+            pass
         mine = {k: v for k, v in json.loads(json.dumps(self.to_dict())).items() if k not in self.RESUMABLE}
         theirs = {k: v for k, v in saved.items() if k not in self.RESUMABLE}
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))

@@ -63,6 +63,12 @@ class SACConfig:
     """Replay capacity in episodes (A.2.1's 1e7 transitions at 225 steps per episode)."""
     distance_threshold: float = 0.05
     """A goal counts as reached when the achieved goal is within this Euclidean distance."""
+    imitation_weight: float = 1.0
+    """Weight of the Q-filtered behaviour-cloning term on demonstration transitions (Nair et al.
+    2018), the paper's "additional imitation learning objective at the lower level" (§5); used
+    only for tasks with a demonstration (push, pick and place, kitchen); 0 turns it off."""
+    demo_batch_size: int = 128
+    """Demonstration transitions (hindsight-relabelled) per gradient step of the imitation term."""
 
 
 class Transition(NamedTuple):
@@ -428,8 +434,15 @@ class GoalSAC:
         return q[0] if single else q
 
     # ----- learning -------------------------------------------------------------------------------
-    def update(self, batch: Transition) -> dict[str, float]:
-        """One gradient step of both critics and the actor, then the Polyak target update."""
+    def update(self, batch: Transition, demo: Transition | None = None) -> dict[str, float]:
+        """One gradient step of both critics and the actor, then the Polyak target update.
+
+        With ``demo`` (transitions of a demonstration) the actor also imitates it: the Q-filtered
+        behaviour-cloning loss of Nair et al. (2018), ``imitation_weight`` times the mean over the
+        demo batch of ``1[Q(s, a_demo, g) > Q(s, pi(s, g), g)] * ||pi(s, g) - a_demo||^2`` with
+        ``pi(s, g)`` the actor's mean action and Q the min of the twin critics: the actor copies
+        the demonstration only where the critic rates the demonstrated action above its own.
+        """
         c = self.config
         x = self._inputs(batch.obs, batch.goal)
         x_next = self._inputs(batch.next_obs, batch.goal)
@@ -453,6 +466,9 @@ class GoalSAC:
         pi_action, log_prob = self._sample(x)
         q_pi = ensemble_min(self.critic, x, pi_action)
         actor_loss = (c.alpha * log_prob - q_pi).mean()
+        imitation = self._imitation_loss(demo) if demo is not None and c.imitation_weight > 0 else None
+        if imitation is not None:
+            actor_loss = actor_loss + c.imitation_weight * imitation
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
@@ -461,7 +477,21 @@ class GoalSAC:
         with torch.no_grad():
             torch._foreach_lerp_(self._target, self._online, 1.0 - c.polyak)
         critic_value, actor_value, q_mean = torch.stack([critic_loss, actor_loss, q.mean()]).tolist()
-        return {"critic_loss": critic_value, "actor_loss": actor_value, "q_mean": q_mean}
+        losses = {"critic_loss": critic_value, "actor_loss": actor_value, "q_mean": q_mean}
+        if imitation is not None:
+            losses["imitation_loss"] = float(imitation.detach())
+        return losses
+
+    def _imitation_loss(self, demo: Transition) -> torch.Tensor:
+        """Q-filtered behaviour cloning on demonstration transitions (``update``'s docstring)."""
+        x = self._inputs(demo.obs, demo.goal)
+        demo_action = self._tensor(demo.action)
+        mean_action = torch.tanh(self._policy(x)[0])
+        with torch.no_grad():
+            q_demo = ensemble_min(self.critic, x, demo_action)
+            q_policy = ensemble_min(self.critic, x, mean_action)
+            keep = (q_demo > q_policy).float()
+        return (keep * (mean_action - demo_action).square().sum(dim=-1)).mean()
 
     # ----- checkpoints ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:

@@ -26,6 +26,7 @@ STATUS_FIELDS: dict[str, tuple[type, str]] = {
     "sac_updates": (int, "gradient updates of the SAC primitive"),
     "dpo_updates": (int, "DPO updates of the higher-level policy"),
     "success_rate": (float, "success rate of recent training episodes, 0 to 1"),
+    "last_label_id": (int, "id of the newest label the trainer has read from the store"),
 }
 
 

@@ -18,6 +18,49 @@ def maze_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
     return distance[:, 0] - distance[:, -1]
 
 
+def _goal_distance(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(achieved - np.asarray(env.unwrapped.goal, np.float32)[:3], axis=-1)
+
+
+def push_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
+    """Per higher-level step, how much closer the block got to the goal (m)."""
+    distance = _goal_distance(env, achieved)  # (L, k + 1)
+    return distance[:, 0] - distance[:, -1]
+
+
+LIFT_CREDIT = 0.5
+"""Pick-and-place teacher: metres of goal distance one metre of lift is worth, ..."""
+LIFT_CAP = 0.05
+"""... for the first 5 cm the block is off the table, ..."""
+LIFT_FAR = 0.05
+"""... in full while the block is at least this far from the goal in the plane (m), less nearer."""
+
+
+def pick_and_place_potential(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
+    """Φ(b) = ‖b − g‖ − LIFT_CREDIT · min(lift, LIFT_CAP) · min(1, ‖b_xy − g_xy‖ / LIFT_FAR).
+
+    lift = the block's height above where it rests on the table. A watcher sees picking the block
+    up as progress even when the goal is on the table, where lifting adds to ‖b − g‖; the credit
+    fades as the block comes over the goal, where setting it down (or into the air goal) counts.
+    """
+    goal = np.asarray(env.unwrapped.goal, np.float32)[:3]
+    lift = np.clip(achieved[..., 2] - env.unwrapped.height_offset, 0.0, LIFT_CAP)
+    planar = np.linalg.norm(achieved[..., :2] - goal[:2], axis=-1)
+    return _goal_distance(env, achieved) - LIFT_CREDIT * lift * np.minimum(1.0, planar / LIFT_FAR)
+
+
+def pick_and_place_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
+    """Per higher-level step, the decrease of ``pick_and_place_potential`` (m)."""
+    potential = pick_and_place_potential(env, achieved)  # (L, k + 1)
+    return potential[:, 0] - potential[:, -1]
+
+
+def kitchen_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
+    """Per higher-level step, how much nearer the microwave is to open: hand to handle, then door (m)."""
+    remaining = env.unwrapped.distance_to_open(achieved)  # (L, k + 1)
+    return remaining[:, 0] - remaining[:, -1]
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
     name: str
@@ -30,6 +73,14 @@ class TaskSpec:
     """trailing observation dims that are constant within an episode (the maze cells)"""
     progress: Callable[[gym.Env, np.ndarray], np.ndarray]
     """the scripted teacher's per-step measure: achieved goals (L, k + 1, G) -> (L,)"""
+    demo: bool = False
+    """whether every algorithm gets one scripted demonstration and the lower level's imitation loss
+    (§5: pick and place, push and kitchen; ``trainer.demos``)"""
+
+    @property
+    def episode_steps(self) -> int:
+        """Steps of a training episode: whole subgoal periods (49 of push's 50-step horizon)."""
+        return self.horizon // self.subgoal_period * self.subgoal_period
 
     def make(self, **kwargs) -> gym.Env:
         return gym.make(self.gym_id, max_episode_steps=self.horizon, **kwargs)
@@ -37,4 +88,8 @@ class TaskSpec:
 
 TASKS: dict[str, TaskSpec] = {
     "maze": TaskSpec("maze", "dipper/FourRoomMaze-v0", 225, 15, 110, maze_progress),
+    "push": TaskSpec("push", "dipper/FetchPush-v0", 50, 7, 0, push_progress, demo=True),
+    "pick_and_place": TaskSpec("pick_and_place", "dipper/FetchPickAndPlace-v0", 50, 7, 0, pick_and_place_progress,
+                               demo=True),
+    "kitchen": TaskSpec("kitchen", "dipper/KitchenMicrowave-v0", 225, 15, 0, kitchen_progress, demo=True),
 }

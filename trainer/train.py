@@ -15,6 +15,7 @@ import json
 import os
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ import torch
 
 from db import Segment, Store
 from trainer.config import ConfigError, TrainConfig
+from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
@@ -117,7 +119,19 @@ class Trainer:
 
         # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1)
         self.lower = GoalSAC(obs_dim, goal_dim, action_dim, config.lower, seed=config.seed)
-        self.lower_buffer = self._buffer(self.task.horizon, action_dim, config.lower)
+        self.lower_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower)
+        # §5: push, pick and place and kitchen give every algorithm one scripted demonstration,
+        # stored in the replay buffer and imitated by the lower level (GoalSAC.update's Q-filtered
+        # behaviour cloning, on the demonstration's own hindsight-relabelled transitions)
+        self.demo = record_demo(config.env) if self.task.demo else None
+        self.demo_buffer: HERBuffer | None = None
+        if self.demo is not None:
+            self.demo_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower, n_episodes=1)
+            goals = np.repeat(self.demo.desired_goal[None], len(self.demo.action), axis=0)
+            for buffer in (self.lower_buffer, self.demo_buffer):
+                buffer.store_episode(self.demo.context, self.demo.state, self.demo.achieved, goals, self.demo.action)
+            sample = self.demo_buffer.sample(len(self.demo.action), self.rng)
+            self.lower.update_normalizers(sample.obs, sample.goal)
         # higher level: π_U trained by DIPPER (eq. 15), or by SAC for the HIER baseline
         self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
         if config.algo == "hier":
@@ -147,10 +161,10 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self.last_eval: dict[str, float] = {}
 
-    def _buffer(self, horizon: int, action_dim: int, sac: SACConfig) -> HERBuffer:
+    def _buffer(self, horizon: int, action_dim: int, sac: SACConfig, n_episodes: int | None = None) -> HERBuffer:
         goal_dim = self.subgoal_low.shape[0]
         return HERBuffer(
-            n_episodes=max(1, sac.buffer_episodes),
+            n_episodes=n_episodes or max(1, sac.buffer_episodes),
             horizon=horizon,
             state_dim=self.state_dim,
             context_dim=self.task.context_dims,
@@ -284,7 +298,8 @@ class Trainer:
         """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18)."""
         losses: dict[str, float] = {}
         for _ in range(self.config.n_batches):
-            losses = self.lower.update(self.lower_buffer.sample(self.config.lower.batch_size, self.rng))
+            demo = None if self.demo_buffer is None else self.demo_buffer.sample(self.config.lower.demo_batch_size, self.rng)
+            losses = self.lower.update(self.lower_buffer.sample(self.config.lower.batch_size, self.rng), demo)
             self.sac_updates += 1
         return {f"lower_{name}": value for name, value in losses.items()}
 
@@ -423,7 +438,7 @@ class Trainer:
     def write_status(self, run_dir: Path) -> None:
         """The figures the web app shows (``GET /api/stats``), after every episode."""
         write_status(run_dir, env_steps=self.env_steps, episodes=self.episodes, sac_updates=self.sac_updates,
-                     dpo_updates=self.dpo_updates,
+                     dpo_updates=self.dpo_updates, last_label_id=self.last_label_id,
                      success_rate=float(np.mean(self.recent["success"])) if self.recent["success"] else 0.0)
 
     def metrics_row(self, started: float, steps_at_start: int) -> dict[str, float]:
@@ -475,8 +490,13 @@ def prepare_run_dir(config: TrainConfig) -> tuple[Path, dict | None]:
     return run_dir, checkpoint
 
 
-def train(config: TrainConfig, progress: bool = True) -> Trainer:
-    """Train until ``config.steps`` env steps, resuming from the run folder's checkpoint."""
+def train(config: TrainConfig, progress: bool = True,
+          on_episode: Callable[[Trainer, Episode], None] | None = None) -> Trainer:
+    """Train until ``config.steps`` env steps, resuming from the run folder's checkpoint.
+
+    ``on_episode(trainer, episode)`` is called after every training episode (``dipper serve`` sends
+    some of them to the 3-D view with it); it must return at once.
+    """
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     config.validate()
@@ -484,6 +504,8 @@ def train(config: TrainConfig, progress: bool = True) -> Trainer:
     config.run_dir = str(run_dir)
     store = Store.for_run(run_dir)
     trainer = Trainer(config, store)
+    if trainer.demo is not None:
+        trainer.demo.save(run_dir / DEMO_FILE)  # the demonstration this run imitates, to inspect or replay
     if checkpoint is not None:
         trainer.load_state_dict(checkpoint)
         trainer.load_buffers(run_dir / REPLAY)
@@ -497,7 +519,9 @@ def train(config: TrainConfig, progress: bool = True) -> Trainer:
     with Progress(*columns, disable=not progress, transient=False) as bar:
         task_id = bar.add_task(f"{config.env} {config.algo}", total=config.steps, completed=trainer.env_steps, status="")
         while trainer.env_steps < config.steps:
-            trainer.train_episode()
+            episode = trainer.train_episode()
+            if on_episode is not None:
+                on_episode(trainer, episode)
             trainer.write_status(run_dir)
             if config.eval_every and trainer.episodes % config.eval_every == 0:
                 trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)

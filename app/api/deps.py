@@ -14,15 +14,17 @@ from app.settings import Settings
 from db import Store
 
 
-def get_store(request: Request) -> Store:
+# The dependencies are ``async def`` because FastAPI runs a plain ``def`` dependency in its thread
+# pool, a thread hop per dependency and request.
+async def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_now(request: Request) -> dt.datetime:
+async def get_now(request: Request) -> dt.datetime:
     """The current time from the app's clock (tests pass a fake clock to ``create_app``)."""
     clock: Callable[[], dt.datetime] = request.app.state.clock
     return clock()
@@ -35,7 +37,7 @@ NowDep = Annotated[dt.datetime, Depends(get_now)]
 _bearer = HTTPBearer(auto_error=False, description="the admin token (DIPPER_ADMIN_TOKEN, or printed by `dipper serve`)")
 
 
-def require_admin(
+async def require_admin(
     settings: SettingsDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:

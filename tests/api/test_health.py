@@ -20,7 +20,7 @@ def test_openapi_documents_every_endpoint(client):
     assert set(spec["paths"]) == {
         "/api/health", "/api/pairs/next", "/api/labels", "/api/labels/export",
         "/api/segments/{segment_id}", "/api/clips/{clip_name}", "/api/stats",
-        "/api/annotators/stats", "/api/legend", "/api/events",
+        "/api/annotators/stats", "/api/legend", "/api/events", "/api/viewer", "/api/viewer/pairs/{pair_id}",
     }
     label_in = spec["components"]["schemas"]["LabelIn"]
     assert label_in["properties"]["preference"]["enum"] == ["left", "right", "equal", "skip"]

@@ -11,7 +11,7 @@ from app.api.errors import BodySizeLimit
 LABELS = "/api/labels"
 
 
-def test_a_label_is_stored_with_the_lease_shown_at(client, seed, clock, store, db_rows):
+def test_a_label_is_stored_with_the_lease_shown_at(client, seed, clock, store):
     segment_ids, (pair_id,) = seed(1)
     shown = client.get("/api/pairs/next", params={"annotator": "alice"}).json()
     clock.advance(7.5)
@@ -23,7 +23,8 @@ def test_a_label_is_stored_with_the_lease_shown_at(client, seed, clock, store, d
     assert record.shown_at == dt.datetime.fromisoformat(shown["shown_at"])
     assert record.answered_at == clock.now and record.answered_at - record.shown_at == dt.timedelta(seconds=7.5)
     assert (record.segment_1_id, record.segment_2_id) == tuple(segment_ids)
-    assert db_rows()["pair_leases"] == []  # the lease ended with the answer
+    # the lease ended with the answer: bob, kept from the pair while alice held it, now gets it
+    assert client.get("/api/pairs/next", params={"annotator": "bob"}).json()["pair_id"] == pair_id
     # the trainer reads it back as before
     (label,) = store.label_records(0)
     assert (label.id, label.p_left) == (record.id, 0.0)

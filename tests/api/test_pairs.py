@@ -46,13 +46,14 @@ def test_two_annotators_get_different_pairs(client, seed):
 
 def test_asking_again_shows_the_same_pair_and_renews_the_lease(client, seed, clock, db_rows):
     _, pair_ids = seed(2)
+    before = db_rows()
     first = next_pair(client, "alice").json()
     clock.advance(30)
     again = next_pair(client, "alice").json()
     assert again["pair_id"] == first["pair_id"] == pair_ids[0]
     assert again["shown_at"] == first["shown_at"]  # still the first showing
     assert dt.datetime.fromisoformat(again["leased_until"]) == clock.now + dt.timedelta(seconds=60)
-    assert len(db_rows()["pair_leases"]) == 1
+    assert db_rows() == before  # leases live in the serving process: handing pairs out writes nothing
     clock.advance(59)  # 89 s after the first showing: the renewed lease still holds
     assert next_pair(client, "bob").json()["pair_id"] == pair_ids[1]
 
@@ -132,17 +133,16 @@ def test_bad_annotator_is_422_and_leases_nothing(client, seed, db_rows, query, m
     assert db_rows() == before
 
 
-@pytest.mark.parametrize("shared_store", [True, False], ids=["one-store", "store-per-annotator"])
-def test_concurrent_annotators_never_share_a_pair(tmp_path, seed, clock, shared_store):
-    """Threads of one app, or separate stores (as separate server processes have), racing for pairs."""
+def test_concurrent_annotators_never_share_a_pair(tmp_path, seed, clock):
+    """Threads of one serving process racing for pairs (its leases are in that process's memory)."""
     _, pair_ids = seed(8)
-    stores = [Store.for_run(tmp_path)] * 8 if shared_store else [Store.for_run(tmp_path) for _ in range(8)]
+    store = Store.for_run(tmp_path)
     results: dict[str, int | None] = {}
     barrier = threading.Barrier(8)
 
     def ask(index: int) -> None:
         barrier.wait()
-        lease = stores[index].next_pair(f"annotator-{index}", now=clock.now, lease_seconds=60)
+        lease = store.next_pair(f"annotator-{index}", now=clock.now, lease_seconds=60)
         results[f"annotator-{index}"] = None if lease is None else lease.pair_id
 
     threads = [threading.Thread(target=ask, args=(i,)) for i in range(8)]
@@ -150,6 +150,5 @@ def test_concurrent_annotators_never_share_a_pair(tmp_path, seed, clock, shared_
         thread.start()
     for thread in threads:
         thread.join(30)
-    for store in set(stores):
-        store.close()
+    store.close()
     assert sorted(results.values()) == pair_ids

@@ -1,5 +1,6 @@
 """POST /api/labels (an answer) and GET /api/labels/export (every answer, admin only)."""
 
+import asyncio
 from collections.abc import Iterator
 from typing import Annotated
 
@@ -27,15 +28,17 @@ EXPORT_PAGE = 1000  # labels read from the store per query while streaming the e
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing, empty or unknown fields"},
     },
 )
-def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCreated:
+async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCreated:
     """One annotator's answer for one pair: `left` (segment 1 better), `right`, `equal` or `skip`.
 
     `shown_at` is taken from the lease `GET /api/pairs/next` gave this annotator (null if the pair
     was never handed to them); `answered_at` is now. An annotator answers a pair once: a second
-    answer is refused with 409 and the first one stays.
+    answer is refused with 409 and the first one stays. The 201 comes once the label is committed
+    (on disk): the store's writer thread commits every label waiting in one transaction.
     """
     try:
-        return LabelCreated(label_id=store.add_label(body.pair_id, body.annotator, body.preference, answered_at=now))
+        stored = store.submit_label(body.pair_id, body.annotator, body.preference, answered_at=now)
+        return LabelCreated(label_id=await asyncio.wrap_future(stored))
     except UnknownPairError:
         raise HTTPException(
             status.HTTP_404_NOT_FOUND,

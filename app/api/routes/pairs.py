@@ -23,7 +23,7 @@ def clip_ref(segment_id: int) -> ClipRef:
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"},
     },
 )
-def next_pair(
+async def next_pair(
     store: StoreDep,
     settings: SettingsDep,
     now: NowDep,
@@ -37,6 +37,8 @@ def next_pair(
     even when nothing else is left (then 204), so two people never label one pair at once by
     accident. Answer with `POST /api/labels`; the label's `shown_at` is this first showing.
     """
+    # On the event loop, not the thread pool: leases are in memory and the store only reads the
+    # few pairs and labels added since the last call (db/pair_queue.py), far less than a thread hop.
     lease = store.next_pair(annotator, now=now, lease_seconds=settings.lease_seconds)
     if lease is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)

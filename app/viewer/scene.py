@@ -1,0 +1,109 @@
+"""A MuJoCo model as viser meshes: moving bodies through mjviser, fixed geoms as switchable instances.
+
+mjviser (``ViserMujocoScene``) converts the model's geoms to meshes (box, capsule and cylinder from
+MuJoCo's half-sizes, meshes from the model's vertex and face arrays, textures where it can) and
+moves one batched handle per body. It merges the geoms of fixed bodies into one static mesh per
+body at build time, which would freeze the maze walls of whichever episode came first: the
+environments switch fixed geoms on and off per episode by their alpha (``_set_walls``). So the
+fixed geoms (planes aside) are drawn here instead, from mjviser's own per-geom conversion, as one
+batched handle per distinct geometry; ``show_fixed`` shows the ones the model has on now (hidden
+instances get scale 0, so the handles never change size), with a colour per instance.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import mujoco
+import numpy as np
+import trimesh
+import viser
+import viser.transforms as vtf
+from mjviser import ViserMujocoScene
+from mjviser.conversions import create_primitive_mesh, is_fixed_body, mujoco_mesh_to_trimesh
+
+HIDDEN_SITE_GROUP = 5
+"""mjviser hides site groups 3-5: the view draws the goal from the episode, not the model's sites."""
+
+
+def geom_mesh(model: mujoco.MjModel, geom_id: int) -> trimesh.Trimesh:
+    """One geom as a mesh in the geom's own frame (mjviser's conversion; sizes as MuJoCo means them)."""
+    if model.geom_type[geom_id] == mujoco.mjtGeom.mjGEOM_MESH:
+        return mujoco_mesh_to_trimesh(model, geom_id)
+    return create_primitive_mesh(model, geom_id)
+
+
+def geom_rgba(model: mujoco.MjModel) -> np.ndarray:
+    """(ngeom, 4) the colour each geom is drawn with: its material's, else its own; alpha 0 = off."""
+    rgba = model.geom_rgba.copy()
+    material = model.geom_matid >= 0
+    rgba[material, :3] = model.mat_rgba[model.geom_matid[material], :3]
+    rgba[material, 3] *= model.mat_rgba[model.geom_matid[material], 3]
+    return rgba
+
+
+@dataclasses.dataclass
+class FixedGroup:
+    """Fixed geoms sharing one geometry, drawn as instances of one batched mesh."""
+
+    handle: viser.BatchedMeshHandle
+    geom_ids: np.ndarray  # (N,) the geoms, in instance order
+
+
+class ModelScene:
+    """The model's geometry under ``root`` in a viser scene; ``show_state`` places the bodies."""
+
+    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel, root: str = "/env") -> None:
+        self.server = server
+        self.model = model
+        self.root = root
+        plane = mujoco.mjtGeom.mjGEOM_PLANE
+        self.fixed_geoms = np.array([g for g in range(model.ngeom)
+                                     if is_fixed_body(model, model.geom_bodyid[g]) and model.geom_type[g] != plane],
+                                    dtype=np.int64)
+        bodies_model = copy.deepcopy(model)  # mjviser tweaks the copy's visual settings, never the env's
+        bodies_model.geom_rgba[self.fixed_geoms, 3] = 0.0  # mjviser skips these; drawn below
+        bodies_model.site_group[:] = HIDDEN_SITE_GROUP
+        self.bodies = ViserMujocoScene(server, bodies_model, num_envs=1)
+        self.bodies.camera_tracking_enabled = False  # world coordinates, as the overlays are
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        self.fixed_groups = self._add_fixed_groups(data)
+        self.show_fixed(geom_rgba(model)[:, 3] > 0)
+
+    def _add_fixed_groups(self, data: mujoco.MjData) -> list[FixedGroup]:
+        model = self.model
+        by_geometry: dict[tuple, list[int]] = {}
+        for g in self.fixed_geoms:
+            key = (int(model.geom_type[g]), int(model.geom_dataid[g]), tuple(np.round(model.geom_size[g], 6)))
+            by_geometry.setdefault(key, []).append(int(g))
+        colors = (np.clip(geom_rgba(model)[:, :3], 0, 1) * 255).astype(np.uint8)
+        groups = []
+        with self.server.atomic():
+            for index, geom_ids in enumerate(by_geometry.values()):
+                ids = np.array(geom_ids)
+                mesh = geom_mesh(model, ids[0])
+                name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, int(ids[0])) or f"geom_{ids[0]}"
+                handle = self.server.scene.add_batched_meshes_simple(
+                    f"{self.root}/fixed/{index}_{name}", mesh.vertices, mesh.faces,
+                    batched_wxyzs=vtf.SO3.from_matrix(data.geom_xmat[ids].reshape(-1, 3, 3)).wxyz,
+                    batched_positions=data.geom_xpos[ids],
+                    batched_scales=np.ones((len(ids), 3)),
+                    batched_colors=colors[ids], lod="off", cast_shadow=False,
+                )
+                groups.append(FixedGroup(handle, ids))
+        return groups
+
+    def show_fixed(self, visible: np.ndarray, colors: np.ndarray | None = None) -> None:
+        """Show the fixed geoms with ``visible[geom_id]``; ``colors`` (ngeom, 3) uint8 overrides theirs."""
+        with self.server.atomic():
+            for group in self.fixed_groups:
+                on = np.asarray(visible, bool)[group.geom_ids]
+                group.handle.batched_scales = np.repeat(on[:, None].astype(np.float32), 3, axis=1)
+                if colors is not None:
+                    group.handle.batched_colors = np.asarray(colors, np.uint8)[group.geom_ids]
+
+    def show_state(self, data: mujoco.MjData) -> None:
+        """Place every moving body as ``data`` has it (``xpos``/``xmat``, after kinematics)."""
+        self.bodies.update_from_mjdata(data)

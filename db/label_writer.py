@@ -1,0 +1,119 @@
+"""Group commit of labels: one writer thread stores every label waiting in one transaction.
+
+With SQLite's ``synchronous=FULL`` each commit fsyncs the WAL, and the disk allows a few thousand
+fsyncs a second. Committing labels one by one caps labels/s at that rate and makes concurrent
+requests queue for it; here, while one batch is being committed, the next one gathers, so a batch
+holds every label that arrived during the previous fsync. A caller's ``Future`` resolves only
+after the transaction holding its label has committed, so an acknowledged label is on disk.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from concurrent.futures import Future
+
+from sqlalchemy import insert, select
+from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import IntegrityError
+
+from db.models import LabelRow, PairRow
+
+log = logging.getLogger("dipper.db")
+
+MAX_BATCH = 1024  # labels per transaction at most (one INSERT ... VALUES of this many rows)
+
+LABELS = LabelRow.__table__
+_INSERT = insert(LABELS).returning(LABELS.c.id, sort_by_parameter_order=True)
+
+
+class UnknownPairError(LookupError):
+    """The pair id does not exist in the store."""
+
+
+class DuplicateLabelError(ValueError):
+    """This annotator already labelled this pair."""
+
+
+class LabelWriter:
+    """The thread that owns label writes: ``submit(row)`` returns a future of the label id."""
+
+    def __init__(self, engine: Engine, on_commit: Callable[[list[dict]], None]) -> None:
+        """``on_commit(rows)`` runs on the writer thread after each commit, before any future resolves."""
+        self._engine = engine
+        self._on_commit = on_commit
+        self._waiting: queue.SimpleQueue[tuple[dict, Future] | None] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._start_lock = threading.Lock()
+        self.commits = 0
+        """Transactions committed so far (fewer than labels when requests came together)."""
+
+    def submit(self, row: dict) -> Future:
+        """Queue one label row (the labels table's columns but ``id``); the future gives its id, or
+        raises ``UnknownPairError`` or ``DuplicateLabelError`` (then nothing was stored)."""
+        with self._start_lock:
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="dipper-label-writer", daemon=True)
+                self._thread.start()
+        done: Future = Future()
+        self._waiting.put((row, done))
+        return done
+
+    def close(self) -> None:
+        """Commit what is queued, then stop the thread."""
+        with self._start_lock:
+            if self._thread is None:
+                return
+            self._waiting.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _run(self) -> None:
+        with self._engine.connect() as connection:
+            while True:
+                batch, stop = [self._waiting.get()], False
+                while len(batch) < MAX_BATCH and not self._waiting.empty():
+                    batch.append(self._waiting.get())
+                if None in batch:
+                    batch.remove(None)
+                    stop = True
+                if batch:
+                    self._store(connection, batch)
+                if stop:
+                    return
+
+    def _store(self, connection: Connection, batch: list[tuple[dict, Future]]) -> None:
+        rows = [row for row, _ in batch]
+        try:
+            with connection.begin():
+                ids = connection.execute(_INSERT, rows).scalars().all()
+        except IntegrityError:
+            if len(batch) > 1:  # a duplicate or an unknown pair somewhere in it: store each row alone
+                for item in batch:
+                    self._store(connection, [item])
+            else:
+                batch[0][1].set_exception(self._refusal(connection, rows[0]))
+            return
+        except Exception as exc:  # the database is gone, full or locked: nothing of this batch was stored
+            log.exception("storing %d labels failed", len(batch))
+            for _, done in batch:
+                done.set_exception(exc)
+            return
+        self.commits += 1
+        self._on_commit(rows)
+        for (_, done), label_id in zip(batch, ids):
+            done.set_result(label_id)
+
+    @staticmethod
+    def _refusal(connection: Connection, row: dict) -> Exception:
+        """Why the database refused this one row: its pair is unknown, or the annotator labelled it."""
+        with connection.begin():
+            known = connection.execute(select(PairRow.id).where(PairRow.id == row["pair_id"])).first()
+        if known is None:
+            return UnknownPairError(f"pair {row['pair_id']} does not exist")
+        return DuplicateLabelError(f"annotator {row['annotator']!r} already labelled pair {row['pair_id']}")
+
+
+__all__ = ["DuplicateLabelError", "LabelWriter", "UnknownPairError"]

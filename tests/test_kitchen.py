@@ -1,0 +1,144 @@
+"""The Franka kitchen microwave task (paper A.2, A.5) on gymnasium-robotics' real FrankaKitchen-v1 model:
+env, scripted demonstration, teacher measure, clip, and training through the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio
+import numpy as np
+import pytest
+
+from trainer.demos import Demonstration, record_demo
+from trainer.envs.kitchen import GOAL_ANGLE, SUCCESS_ANGLE_TOLERANCE
+from trainer.tasks import TASKS
+
+TASK = TASKS["kitchen"]
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = [
+    "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "4",
+    "--lower.demo-batch-size", "16", "--higher-hidden", "32", "--higher-layers", "1", "--higher-batch-size", "8",
+    "--segment-length", "5", "--feedback-every", "1", "--pairs-per-feedback", "2", "--n-batches", "2",
+    "--eval-every", "2", "--eval-episodes", "1", "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
+]
+
+
+def dipper(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def windows(achieved: np.ndarray, k: int) -> np.ndarray:
+    """(T + 1, G) -> (T // k, k + 1, G): the achieved goals of each higher-level step."""
+    return achieved[np.arange(len(achieved) // k)[:, None] * k + np.arange(k + 1)]
+
+
+def random_rollout(seed: int, steps: int = TASK.horizon):
+    """The env after ``steps`` uniform random actions from ``seed``, with its achieved goals and last info."""
+    env = TASK.make()
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    achieved, info = [obs["achieved_goal"]], {}
+    for _ in range(steps):
+        obs, _, _, _, info = env.step(rng.uniform(-1, 1, 9).astype(np.float32))
+        achieved.append(obs["achieved_goal"])
+    return env, obs, np.asarray(achieved), info
+
+
+@pytest.fixture(scope="module")
+def demo() -> Demonstration:
+    return record_demo("kitchen")
+
+
+def test_reset_and_step_have_the_project_layout():
+    env = TASK.make()
+    obs, _ = env.reset(seed=1)
+    unwrapped = env.unwrapped
+    assert env.action_space.shape == (9,)
+    assert {k: v.shape for k, v in obs.items()} == {"observation": (62,), "achieved_goal": (4,), "desired_goal": (4,)}
+    assert all(v.dtype == np.float32 for v in obs.values())
+    np.testing.assert_allclose(obs["observation"][59:], obs["achieved_goal"][:3])  # the end effector, appended
+    assert obs["achieved_goal"][3] == pytest.approx(0.0, abs=1e-3)  # the door starts closed
+    np.testing.assert_allclose(obs["desired_goal"][:3], unwrapped.handle_position(obs["desired_goal"][3]), atol=1e-6)
+    assert obs["desired_goal"][3] == pytest.approx(0.75 * unwrapped.handle_radius, rel=1e-5)
+    low, high = unwrapped.subgoal_low, unwrapped.subgoal_high
+    for point in (obs["achieved_goal"], obs["desired_goal"]):
+        assert np.all(low <= point) and np.all(point <= high)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert reward == -1.0 and not terminated and not truncated and info["is_success"] is False
+    assert unwrapped.get_replay_state().shape == (unwrapped.model.nq + unwrapped.model.nv,)
+    assert (TASK.horizon, TASK.subgoal_period, TASK.context_dims, TASK.demo) == (225, 15, 0, True)
+
+
+def test_a_seed_reproduces_the_episode_and_replay_states_restore_it():
+    (_, obs_a, achieved_a, _), (env_b, obs_b, achieved_b, _) = random_rollout(5, 20), random_rollout(5, 20)
+    np.testing.assert_array_equal(achieved_a, achieved_b)
+    np.testing.assert_array_equal(obs_a["observation"], obs_b["observation"])
+    _, _, achieved_other, _ = random_rollout(5, 0)
+    assert not np.array_equal(random_rollout(6, 20)[2], achieved_a)  # the seed drives the observation noise
+    np.testing.assert_array_equal(achieved_other[0], achieved_a[0])  # ... not the start state
+    other = TASK.make().unwrapped
+    other.reset(seed=9)
+    other.set_replay_state(np.zeros(0), obs_b["desired_goal"], env_b.unwrapped.get_replay_state())
+    restored = other._get_obs(np.zeros(59))
+    np.testing.assert_allclose(restored["achieved_goal"], obs_b["achieved_goal"], atol=1e-6)
+
+
+def test_the_door_model_follows_the_handle(demo):
+    env = TASK.make().unwrapped
+    env.reset(seed=0)
+    for state, achieved in zip(demo.replay_states[::25], demo.achieved[::25]):
+        env.set_replay_state(demo.context, demo.desired_goal, state)
+        handle = env.data.site_xpos[env.model.site("microhandle_site").id]
+        np.testing.assert_allclose(env.handle_position(achieved[3]), handle, atol=1e-4)
+
+
+def test_the_scripted_controller_opens_the_door_from_every_seed(demo):
+    for seed in (1, 2, 3):
+        assert record_demo("kitchen", seed).success
+    env = TASK.make().unwrapped
+    angle = -demo.achieved[:, 3] / env.handle_radius
+    opened = np.abs(angle - GOAL_ANGLE) < SUCCESS_ANGLE_TOLERANCE  # the environment's own test
+    first = int(np.argmax(opened))
+    assert demo.success and 0 < first < 100 and opened[first:].all()  # open within 100 of 225 steps, and it stays
+    np.testing.assert_array_equal(env.compute_reward(demo.achieved, demo.desired_goal, {}) == 0.0, opened)
+    np.testing.assert_array_equal(demo.action, record_demo("kitchen", 0).action)
+    assert np.all(env.subgoal_low <= demo.achieved) and np.all(demo.achieved <= env.subgoal_high)
+
+
+def test_the_teacher_ranks_the_demo_above_a_random_rollout(demo):
+    for seed in (0, 1):
+        env, _, achieved, info = random_rollout(seed)
+        assert not info["is_success"]
+        demo_return = TASK.progress(env, windows(demo.achieved, TASK.subgoal_period)).sum()
+        random_return = TASK.progress(env, windows(achieved, TASK.subgoal_period)).sum()
+        start = env.unwrapped.distance_to_open(demo.achieved[0])
+        assert demo_return > random_return and demo_return > 0.8 * start
+
+
+def test_a_clip_renders_and_decodes(tmp_path):
+    from trainer.clips import ClipRenderer, random_rollout_segment
+
+    segment = random_rollout_segment(3, 1, TASK.subgoal_period, "kitchen")
+    assert segment.context.shape == (0,) and segment.replay_states.shape == (1, 16, 59)
+    with ClipRenderer(width=128, height=128) as renderer:
+        path = renderer.render_to_file(segment, tmp_path / "clip.mp4")
+    with imageio.get_reader(path, format="FFMPEG") as reader:
+        frames = np.stack(list(reader.iter_data()))
+    assert frames.shape == (16, 128, 128, 3)  # 1 x 15 steps, every state once
+    assert frames.std() > 20  # a picture, not a blank frame
+
+
+def test_train_and_eval_through_the_cli(tmp_path):
+    run_dir = tmp_path / "kitchen"
+    result = dipper("train", "--env", "kitchen", "--algo", "dipper-reparam", "--steps", "450", "--run-dir",
+                    str(run_dir), *SMALL)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1])["env_steps"] == 450
+    assert Demonstration.load(run_dir / "demo.npz").success
+    result = dipper("eval", "--run-dir", str(run_dir), "--episodes", "1", "--seed", "1")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["env"] == "kitchen" and report["episodes"] == 1 and 0.0 <= report["success_rate"] <= 1.0

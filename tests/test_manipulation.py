@@ -1,0 +1,204 @@
+"""Push and pick-and-place (paper A.5.2) on the real Fetch models: env, demonstration, teacher, CLI, clips."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import imageio
+import numpy as np
+import pytest
+import torch
+
+from db import Segment, Store
+from trainer.config import TrainConfig
+from trainer.demos import Demonstration, record_demo
+from trainer.sac import SACConfig, Transition
+from trainer.tasks import TASKS
+from trainer.train import Trainer
+
+ENVS = ("push", "pick_and_place")
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = [
+    "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "10",
+    "--lower.demo-batch-size", "16", "--higher-hidden", "32", "--higher-layers", "1", "--higher-batch-size", "8",
+    "--segment-length", "7", "--feedback-every", "1", "--pairs-per-feedback", "2", "--n-batches", "2",
+    "--eval-every", "2", "--eval-episodes", "1", "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
+]
+
+
+def dipper(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+
+def random_rollout(env_name: str, seed: int) -> tuple[object, np.ndarray, bool]:
+    """The env after a rollout of uniform random actions from ``seed``, its achieved goals and success."""
+    env = TASKS[env_name].make()
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    achieved = [obs["achieved_goal"]]
+    for _ in range(TASKS[env_name].episode_steps):
+        obs, _, _, _, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        achieved.append(obs["achieved_goal"])
+    return env, np.asarray(achieved), bool(info["is_success"])
+
+
+def windows(achieved: np.ndarray, k: int) -> np.ndarray:
+    """(T + 1, G) -> (T // k, k + 1, G): the achieved goals of each higher-level step."""
+    return achieved[np.arange(len(achieved) // k)[:, None] * k + np.arange(k + 1)]
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_reset_and_step_have_the_a52_shapes(env_name):
+    env = TASKS[env_name].make()
+    obs, _ = env.reset(seed=1)
+    assert env.action_space.shape == (4,)
+    assert {k: v.shape for k, v in obs.items()} == {"observation": (20,), "achieved_goal": (3,), "desired_goal": (3,)}
+    assert all(v.dtype == np.float32 for v in obs.values())
+    p, o, q = obs["observation"][:3], obs["observation"][3:6], obs["observation"][6:9]
+    np.testing.assert_allclose(o, obs["achieved_goal"])  # the block is the achieved goal
+    np.testing.assert_allclose(q, o - p, atol=1e-6)
+    low, high = env.unwrapped.subgoal_low, env.unwrapped.subgoal_high
+    for point in (obs["achieved_goal"], obs["desired_goal"]):
+        assert np.all(low <= point) and np.all(point <= high)  # block and goal lie in the subgoal box
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert obs["observation"].shape == (20,) and reward in (-1.0, 0.0) and not terminated and "is_success" in info
+    assert TASKS[env_name].horizon == 50 and TASKS[env_name].subgoal_period == 7
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_a_seed_reproduces_the_episode_and_replay_states_restore_it(env_name):
+    runs = []
+    for _ in range(2):
+        env = TASKS[env_name].make()
+        obs, _ = env.reset(seed=5)
+        rng = np.random.default_rng(0)
+        trace = [np.concatenate([obs["observation"], obs["desired_goal"]])]
+        for _ in range(10):
+            obs, *_ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+            trace.append(np.concatenate([obs["observation"], obs["desired_goal"]]))
+        runs.append((np.asarray(trace), env.unwrapped.get_replay_state(), obs))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    other = TASKS[env_name].make().unwrapped
+    other.reset(seed=9)
+    other.set_replay_state(np.zeros(0), runs[0][2]["desired_goal"], runs[0][1])
+    restored = other._get_obs()
+    np.testing.assert_allclose(restored["observation"], runs[0][2]["observation"], atol=1e-6)
+    np.testing.assert_allclose(restored["desired_goal"], runs[0][2]["desired_goal"])
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_the_scripted_controller_succeeds_and_is_deterministic(env_name):
+    for seed in range(6):
+        demo = record_demo(env_name, seed)
+        assert demo.success and len(demo.action) == TASKS[env_name].episode_steps == 49
+    again = record_demo(env_name, 5)
+    np.testing.assert_array_equal(demo.action, again.action)
+    np.testing.assert_array_equal(demo.replay_states, again.replay_states)
+    if env_name == "pick_and_place":  # the block was carried, not pushed: it left the table
+        assert demo.achieved[:, 2].max() > TASKS[env_name].make().unwrapped.height_offset + 0.03
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_the_teacher_ranks_a_succeeding_demo_above_a_random_rollout(env_name):
+    task = TASKS[env_name]
+    for seed in range(3):
+        demo = record_demo(env_name, seed)
+        env, achieved, success = random_rollout(env_name, seed)  # the same block and goal as the demo
+        assert not success
+        demo_return = task.progress(env, windows(demo.achieved, task.subgoal_period)).sum()
+        random_return = task.progress(env, windows(achieved, task.subgoal_period)).sum()
+        start = np.linalg.norm(demo.achieved[0] - demo.desired_goal)
+        assert demo_return > random_return and demo_return > 0.5 * start
+
+
+def test_pick_and_place_credits_lifting_the_block_far_from_the_goal():
+    task = TASKS["pick_and_place"]
+    env = task.make().unwrapped
+    env.reset(seed=0)
+    rest = env.height_offset
+    env.goal = np.array([1.40, 0.80, rest])  # on the table, 20 cm away in the plane
+    lifted = np.array([[[1.20, 0.80, rest], [1.20, 0.80, rest + 0.05]]], np.float32)  # lifted in place
+    farther = np.hypot(0.2, 0.05) - 0.2  # lifting moved the block 6 mm away from the goal ...
+    assert task.progress(env, lifted)[0] == pytest.approx(0.5 * 0.05 - farther, abs=1e-5)  # ... but earns 2.5 cm
+    assert TASKS["push"].progress(env, lifted)[0] == pytest.approx(-farther, abs=1e-5)
+
+
+def test_the_trainer_stores_the_demo_and_imitates_it(tmp_path):
+    config = TrainConfig(env="pick_and_place", run_dir=str(tmp_path), segment_length=7, feedback_every=1,
+                         pairs_per_feedback=2, n_batches=2, higher_hidden=32, higher_layers=1, higher_batch_size=8,
+                         lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10, demo_batch_size=16),
+                         torch_threads=1)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    assert len(trainer.lower_buffer) == 1 and len(trainer.demo_buffer) == 1  # the demonstration, before any rollout
+    np.testing.assert_array_equal(trainer.lower_buffer.action[0], trainer.demo.action)
+    trainer.train_episode()
+    assert len(trainer.lower_buffer) == 2 and trainer.env_steps == 49
+    assert trainer.last_losses["lower_imitation_loss"] >= 0.0
+
+
+def test_the_imitation_term_is_q_filtered():
+    from trainer.sac import GoalSAC
+
+    sac = GoalSAC(3, 3, 2, SACConfig(hidden=4, layers=1, batch_size=8), seed=0)
+    obs, goal = np.zeros((8, 3), np.float32), np.zeros((8, 3), np.float32)
+    demo = Transition(obs, goal, np.full((8, 2), 0.5, np.float32), np.zeros(8, np.float32), obs)
+    with torch.no_grad():  # a critic that rates every action the same: the demo is never better
+        for weight, bias in zip(sac.critic.weights, sac.critic.biases):
+            weight.zero_()
+            bias.zero_()
+    assert float(sac._imitation_loss(demo).detach()) == 0.0
+    with torch.no_grad():  # Q = a_0 + a_1 (through one ReLU unit): the demo's 0.5s beat the actor's ~0
+        sac.critic.weights[0][:, 6:8, 0] = 1.0
+        sac.critic.weights[-1][:, 0, 0] = 1.0
+    loss = sac._imitation_loss(demo).detach()
+    with torch.no_grad():
+        mean = torch.tanh(sac._policy(sac._inputs(obs, goal))[0])
+    expected = ((mean - 0.5).square().sum(-1) * (mean.sum(-1) < 1.0)).mean()
+    assert float(loss) == pytest.approx(float(expected)) and float(loss) > 0
+
+
+def test_dipper_demo_writes_the_demonstration_and_refuses_bad_input(tmp_path):
+    out = tmp_path / "demos" / "push.npz"
+    result = dipper("demo", "--env", "push", "--out", str(out), "--seed", "2")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report == {"env": "push", "seed": 2, "out": str(out), "steps": 49, "success": True}
+    demo = Demonstration.load(out)
+    np.testing.assert_array_equal(demo.action, record_demo("push", 2).action)
+    for args, message in ((["--env", "maze"], "no scripted demonstration"), (["--env", "moon"], "one of: push"),
+                          (["--env", "push", "--seed", "-1"], "--seed must be >= 0")):
+        bad = dipper("demo", *args, "--out", str(tmp_path / "bad.npz"))
+        assert bad.returncode == 2 and message in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad.npz").exists()
+
+
+@pytest.mark.parametrize("env_name, algo", [("push", "dipper-reparam"), ("pick_and_place", "hier")])
+def test_train_and_eval_through_the_cli(env_name, algo, tmp_path):
+    run_dir = tmp_path / env_name
+    result = dipper("train", "--env", env_name, "--algo", algo, "--steps", "98", "--run-dir", str(run_dir), *SMALL)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1])["env_steps"] == 98
+    assert Demonstration.load(run_dir / "demo.npz").success
+    result = dipper("eval", "--run-dir", str(run_dir), "--episodes", "2", "--seed", "1")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["env"] == env_name and report["episodes"] == 2 and 0.0 <= report["success_rate"] <= 1.0
+    assert 0.0 < report["subgoal_distance"] < 1.0
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_a_clip_renders_and_decodes(env_name, tmp_path):
+    from trainer.clips import ClipRenderer, random_rollout_segment
+
+    segment = random_rollout_segment(3, 2, TASKS[env_name].subgoal_period, env_name)
+    assert isinstance(segment, Segment) and segment.context.shape == (0,)
+    with ClipRenderer(width=128, height=128) as renderer:
+        path = renderer.render_to_file(segment, tmp_path / "clip.mp4")
+    with imageio.get_reader(path, format="FFMPEG") as reader:
+        frames = np.stack(list(reader.iter_data()))
+    assert frames.shape == (15, 128, 128, 3)  # 2 x 7 steps, every state once
+    r, g, b = (frames[0][..., i].astype(int) for i in range(3))
+    assert ((r > 140) & (g < 70) & (b < 70)).sum() >= 5, "the red goal marker should be in view"

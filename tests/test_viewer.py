@@ -1,0 +1,364 @@
+"""The 3-D research view: geometry sizes, live rollouts from a real training run, pairs, the serve wiring.
+
+The scene is read back from the viser server itself: the handles the view moves and the server's
+registry of scene nodes (``server.scene._handle_from_node_name``), which is what a browser that
+connects gets. ``tests/test_viewer_browser.py`` opens the same view in Chromium.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import mujoco
+import numpy as np
+import pytest
+import torch
+import trimesh
+import viser
+import viser.transforms as vtf
+
+from app.legend import GOAL_RGBA, SUBGOAL_RGBA
+from app.viewer import RolloutPublisher
+from app.viewer.scene import ModelScene
+from app.viewer.view import PAIR_RGB, ResearchView, Track, distance_rgb, rgb
+from db import Store
+from trainer.config import TrainConfig
+from trainer.sac import SACConfig
+from trainer.train import train
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parent.parent
+K = 15  # the maze's subgoal period
+
+MESH_VERTICES = np.array([[0.3, 0.1, 0.0], [0.5, 0.1, 0.0], [0.3, 0.4, 0.0], [0.3, 0.1, 0.2]])  # a tetrahedron, off-centre
+GEOMS = {  # name: (XML attributes, half-extents along x, y, z of the geom in its frame)
+    "box": ('type="box" size="0.1 0.2 0.3"', (0.1, 0.2, 0.3)),
+    "sphere": ('type="sphere" size="0.05"', (0.05, 0.05, 0.05)),
+    "capsule": ('type="capsule" size="0.04 0.1"', (0.04, 0.04, 0.14)),  # half-length + radius along z
+    "cylinder": ('type="cylinder" size="0.06 0.15"', (0.06, 0.06, 0.15)),
+}
+
+
+def small_model() -> mujoco.MjModel:
+    """Each shape twice: as a fixed geom of the world body (x = 0), and in a free body (x = 2)."""
+    vertices = " ".join(f"{v:g}" for v in MESH_VERTICES.ravel())
+    fixed, moving = [], []
+    for i, (name, (attributes, _)) in enumerate(GEOMS.items()):
+        fixed.append(f'<geom name="fixed_{name}" {attributes} pos="0 {i} 1" rgba="0.2 0.4 0.6 1"/>')
+        moving.append(f'<body name="moving_{name}" pos="2 {i} 1"><freejoint/><geom {attributes} rgba="0.6 0.4 0.2 1"/></body>')
+    xml = f"""<mujoco><asset><mesh name="tetra" vertex="{vertices}"/></asset><worldbody>
+      {''.join(fixed)}<geom name="fixed_mesh" type="mesh" mesh="tetra" pos="0 5 1"/>
+      {''.join(moving)}<body name="moving_mesh" pos="2 5 1"><freejoint/><geom type="mesh" mesh="tetra"/></body>
+    </worldbody></mujoco>"""
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def fixed_instance_points(scene: ModelScene, geom_id: int) -> np.ndarray:
+    """World-space vertices of one fixed geom as the scene draws it (its instance of a batched mesh)."""
+    for group in scene.fixed_groups:
+        if geom_id in group.geom_ids:
+            i = list(group.geom_ids).index(geom_id)
+            handle = group.handle
+            rotation = vtf.SO3(handle.batched_wxyzs[i]).as_matrix()
+            return (handle.vertices * handle.batched_scales[i]) @ rotation.T + handle.batched_positions[i]
+    raise AssertionError(f"geom {geom_id} is not drawn")
+
+
+def glb_points(handle) -> np.ndarray:
+    """Vertices of a body's mesh as mjviser sent it (GLB bytes), in the body frame."""
+    loaded = trimesh.load(io.BytesIO(handle.glb_data), file_type="glb", force="mesh")
+    return np.asarray(loaded.vertices)
+
+
+@pytest.fixture
+def server():
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield server
+    server.stop()
+
+
+def test_geometry_sizes_match_the_mujoco_model(server):
+    model = small_model()
+    scene = ModelScene(server, model)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    for i, (name, (_, half)) in enumerate(GEOMS.items()):
+        points = fixed_instance_points(scene, model.geom(f"fixed_{name}").id)
+        np.testing.assert_allclose(points.max(0) - points.min(0), 2 * np.array(half), rtol=0.03, err_msg=name)
+        np.testing.assert_allclose((points.max(0) + points.min(0)) / 2, [0, i, 1], atol=1e-6, err_msg=name)
+        body = glb_points(server.scene._handle_from_node_name[f"/bodies/moving_{name}/group0"])
+        np.testing.assert_allclose(body.max(0) - body.min(0), 2 * np.array(half), rtol=0.03, err_msg=name)
+    sphere = fixed_instance_points(scene, model.geom("fixed_sphere").id)
+    np.testing.assert_allclose(np.linalg.norm(sphere - [0, 1, 1], axis=1), 0.05, rtol=1e-5)  # every vertex on the sphere
+    # a mesh is drawn from the model's vertex and face arrays: the XML's vertices, where the XML put them
+    mesh = fixed_instance_points(scene, model.geom("fixed_mesh").id)
+    np.testing.assert_allclose(np.unique(mesh.round(6), axis=0), np.unique((MESH_VERTICES + [0, 5, 1]).round(6), axis=0),
+                               atol=1e-6)
+    np.testing.assert_allclose(np.unique(glb_points(server.scene._handle_from_node_name["/bodies/moving_mesh/group0"])
+                                         .round(5), axis=0), np.unique(MESH_VERTICES.round(5), axis=0), atol=1e-5)
+    # bodies are placed from the physics state
+    data.qpos[model.joint(model.body("moving_box").jntadr[0]).qposadr[0]:][:3] = [3.0, -1.0, 0.5]
+    mujoco.mj_kinematics(model, data)
+    scene.show_state(data)
+    handle = server.scene._handle_from_node_name["/bodies/moving_box/group0"]
+    np.testing.assert_allclose(handle.batched_positions[0], [3.0, -1.0, 0.5], atol=1e-6)
+
+
+def test_fixed_geoms_follow_the_models_switches(server):
+    model = small_model()
+    scene = ModelScene(server, model)
+    box = model.geom("fixed_box").id
+    assert np.ptp(fixed_instance_points(scene, box), axis=0).max() > 0
+    visible = np.ones(model.ngeom, bool)
+    visible[box] = False
+    colors = np.zeros((model.ngeom, 3), np.uint8)
+    colors[box] = (1, 2, 3)
+    scene.show_fixed(visible, colors)
+    assert np.ptp(fixed_instance_points(scene, box), axis=0).max() == 0  # hidden: scale 0
+    assert np.ptp(fixed_instance_points(scene, model.geom("fixed_sphere").id), axis=0).max() > 0
+    group = next(g for g in scene.fixed_groups if box in g.geom_ids)
+    assert tuple(group.handle.batched_colors[list(group.geom_ids).index(box)]) == (1, 2, 3)
+
+
+# ---- a real training run --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """Three maze episodes of a tiny DIPPER run, each recorded and sent through the real publisher."""
+    run_dir = tmp_path_factory.mktemp("viewer") / "run"
+    config = TrainConfig(
+        run_dir=str(run_dir), steps=3 * 225, teacher="none", segment_length=5, feedback_every=1, pairs_per_feedback=3,
+        lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10), higher_hidden=32, higher_layers=1,
+        higher_batch_size=8, torch_threads=1, eval_every=0, log_every=1)
+    live, full = queue.Queue(maxsize=10), queue.Queue(maxsize=1)
+    publishers = [RolloutPublisher(live, min_interval=0.0), RolloutPublisher(full, min_interval=0.0)]
+    episodes = []
+
+    def on_episode(trainer, episode):
+        episodes.append(episode)
+        for publisher in publishers:
+            publisher(trainer, episode)
+
+    trainer = train(config, progress=False, on_episode=on_episode)
+    return {"run_dir": run_dir, "episodes": episodes, "queue": live, "publishers": publishers, "trainer": trainer}
+
+
+def test_the_publisher_never_blocks_and_drops_when_full(trained):
+    live, full = trained["publishers"]
+    assert (live.sent, live.dropped) == (3, 0)
+    assert (full.sent, full.dropped) == (1, 2)  # nobody read it: the trainer went on
+    throttled = RolloutPublisher(queue.Queue(), min_interval=3600.0)
+    for episode in trained["episodes"]:
+        throttled(trained["trainer"], episode)
+    assert (throttled.sent, throttled.dropped, throttled.queue.qsize()) == (1, 0, 1)  # one per interval
+
+
+@pytest.fixture
+def view(trained):
+    view = ResearchView("maze", port=0, run_dir=trained["run_dir"])
+    yield view
+    view.stop()
+
+
+def wait_until(predicate, timeout=20.0, what="condition"):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def test_live_rollout_puts_goal_subgoals_path_and_distances_in_the_scene(trained, view):
+    view.playing = False
+    view.attach(trained["queue"])
+    wait_until(lambda: view.shown is not None and view.shown.episode == 3, what="the third episode in the view")
+    episode = trained["episodes"][-1]
+    nodes = view.server.scene._handle_from_node_name
+    assert nodes["/live"].visible and not nodes["/pair/left"].visible
+    np.testing.assert_allclose(nodes["/live/goal"].position, episode.desired_goal, atol=1e-6)
+    assert tuple(nodes["/live/goal"].color) == rgb(GOAL_RGBA)
+    assert len(episode.subgoals) == 15
+    for i, subgoal in enumerate(episode.subgoals):
+        sphere = nodes[f"/live/subgoals/{i}"]
+        np.testing.assert_allclose(sphere.position, subgoal, atol=1e-6)
+        assert sphere.visible and tuple(sphere.color) == rgb(SUBGOAL_RGBA)
+        assert nodes[f"/live/subgoals/{i}/label"].text == str(i + 1)
+    path = nodes["/live/path"].points
+    np.testing.assert_allclose(path[:, 0], episode.achieved[:-1], atol=1e-6)
+    np.testing.assert_allclose(path[:, 1], episode.achieved[1:], atol=1e-6)
+    distances = nodes["/live/distances"]
+    reached = episode.achieved[K::K]
+    np.testing.assert_allclose(distances.points[:, 0], episode.subgoals, atol=1e-6)
+    np.testing.assert_allclose(distances.points[:, 1], reached, atol=1e-6)
+    lengths = np.linalg.norm(distances.points[:, 1] - distances.points[:, 0], axis=1)
+    assert lengths.mean() == pytest.approx(episode.subgoal_distance(K), rel=1e-5)  # Fig. 3/4's measure
+    np.testing.assert_array_equal(distances.colors[:, 0], distance_rgb(lengths))
+    assert len(set(map(tuple, distances.colors[:, 0]))) > 1 or lengths.std() < 0.01
+    # the three episodes are in the picker, newest first
+    assert view.episode_picker.options[0].startswith("episode 3 ") and len(view.episode_picker.options) == 3
+    # the arm replays the episode: at the last step the gripper is where the physics state puts it
+    view._set_step(len(episode.achieved) - 1)
+    env = view.unwrapped
+    env.set_replay_state(episode.context, episode.desired_goal, episode.replay_states[-1])
+    gripper = env.model.body("robot0:gripper_link").id
+    handle = nodes["/bodies/robot0:gripper_link/group0"]
+    np.testing.assert_allclose(handle.batched_positions[0], env.data.xpos[gripper], atol=1e-5)
+    # this episode's walls: a wall block is drawn exactly where the maze has a wall
+    walls = [g for g in view.scene.fixed_groups if "wall" in g.handle.name]
+    assert len(walls) == 1
+    drawn = walls[0].handle.batched_scales[:, 0] > 0
+    np.testing.assert_array_equal(drawn, episode.context.astype(bool))
+
+
+def test_figures_and_curves_come_from_the_run_folder(trained, view):
+    view.refresh_figures()
+    assert "env steps **675**" in view.figures.content and "episodes **3**" in view.figures.content
+    steps, distance = view.distance_plot.data
+    np.testing.assert_allclose(steps, [225, 450, 675])
+    expected = [episode.subgoal_distance(K) for episode in trained["episodes"]]
+    np.testing.assert_allclose(distance, expected, rtol=1e-5)  # log_every=1: one episode per row
+
+
+def test_pair_shows_both_segments_as_ghost_trajectories_in_sync(trained, view):
+    store = Store.for_run(trained["run_dir"])
+    try:
+        pair_id = 1
+        left, right = (store.segment(i) for i in store.pair(pair_id))
+    finally:
+        store.close()
+    view.playing = False
+    view.show_pair(pair_id, left, right)
+    nodes = view.server.scene._handle_from_node_name
+    assert view.mode == "pair" and not view.follow.value
+    assert not nodes["/live"].visible and nodes["/pair/left"].visible and nodes["/pair/right"].visible
+    steps = left.num_steps * K + 1
+    assert view.slider.max == steps - 1
+    for side, segment in (("left", left), ("right", right)):
+        assert tuple(nodes[f"/pair/{side}/subgoals/0"].color) == PAIR_RGB[side]
+        np.testing.assert_allclose(nodes[f"/pair/{side}/subgoals/{segment.num_steps - 1}"].position,
+                                   segment.subgoals[-1], atol=1e-6)
+        np.testing.assert_allclose(nodes[f"/pair/{side}/path"].points[0, 0], segment.achieved[0, 0], atol=1e-6)
+        np.testing.assert_allclose(nodes[f"/pair/{side}/path"].points[-1, 1], segment.achieved[-1, -1], atol=1e-6)
+    view._set_step(K + 3)  # the slider's step moves both ghosts: step 3 of the second subgoal of each
+    for side, segment in (("left", left), ("right", right)):
+        np.testing.assert_allclose(nodes[f"/pair/{side}/ghost"].position, segment.achieved[1, 3], atol=1e-6)
+        assert nodes[f"/pair/{side}/subgoals/1"].scale != nodes[f"/pair/{side}/subgoals/0"].scale
+    # walls in one maze only are tinted with that side's colour
+    walls = next(g for g in view.scene.fixed_groups if "wall" in g.handle.name)
+    only_left = left.context.astype(bool) & ~right.context.astype(bool)
+    if only_left.any():
+        assert tuple(walls.handle.batched_colors[np.argmax(only_left)]) == PAIR_RGB["left"]
+    np.testing.assert_array_equal(walls.handle.batched_scales[:, 0] > 0,
+                                  left.context.astype(bool) | right.context.astype(bool))
+    track = Track.from_segment(left)
+    assert track.steps == steps and np.allclose(track.reached, left.achieved[:, -1])
+    view.follow.value = True  # back to live
+    view.show_live()
+    assert view.mode == "live"
+
+
+def test_the_api_shows_a_pair_in_the_view(trained, view):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    app = create_app(Settings.for_run(trained["run_dir"], admin_token="t", render_clips=False))
+    with TestClient(app) as client:
+        assert client.get("/api/viewer").json() == {"running": False, "port": None, "mode": None, "pair_id": None}
+        assert client.post("/api/viewer/pairs/1").status_code == 503
+        app.state.viewer = view
+        assert client.get("/api/viewer").json()["port"] == view.port
+        assert client.post("/api/viewer/pairs/999").status_code == 404
+        answer = client.post("/api/viewer/pairs/2")
+        assert answer.status_code == 200, answer.text
+        assert answer.json() == {"running": True, "port": view.port, "mode": "pair", "pair_id": 2}
+    assert view.pair_id == 2
+
+
+# ---- dipper serve -----------------------------------------------------------------------------
+
+SMALL = ["--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "10",
+         "--higher-hidden", "32", "--higher-layers", "1", "--segment-length", "5", "--eval-every", "0",
+         "--torch-threads", "1"]
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def serve(run_dir: Path, port: int, viser_port: int):
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "serve", "--run-dir", str(run_dir), "--port", str(port),
+         "--viser-port", str(viser_port), *SMALL],
+        cwd=ROOT, env={**os.environ, "DIPPER_ADMIN_TOKEN": "t"}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+        text=True, start_new_session=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True).start()
+    deadline = time.monotonic() + 90
+    while True:
+        assert process.poll() is None, "".join(lines)
+        assert time.monotonic() < deadline, "dipper serve did not answer /api/health within 90 s"
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=1).status_code == 200:
+                return process, lines
+        except httpx.TransportError:
+            time.sleep(0.3)
+
+
+def stop(process) -> None:
+    os.killpg(process.pid, signal.SIGTERM)
+    try:
+        process.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait(timeout=10)
+
+
+@pytest.mark.slow
+def test_serve_says_when_the_viser_port_is_busy_and_keeps_the_labelling_page(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        viser_port, port = busy.getsockname()[1], free_port()
+        process, lines = serve(tmp_path / "run", port, viser_port)
+        try:
+            wait_until(lambda: any("3-D view" in line for line in lines), what="the 3-D view line")
+            line = next(line for line in lines if "3-D view" in line)
+            assert f"dipper: 3-D view not started: port {viser_port} busy (" in line
+            assert "pick another with --viser-port" in line
+            assert httpx.get(f"http://127.0.0.1:{port}/").status_code == 200
+            assert httpx.get(f"http://127.0.0.1:{port}/api/viewer").json()["running"] is False
+        finally:
+            stop(process)
+
+
+@pytest.mark.slow
+def test_serve_runs_the_view_with_live_rollouts_and_pairs(tmp_path):
+    viser_port, port = free_port(), free_port()
+    process, lines = serve(tmp_path / "run", port, viser_port)
+    try:
+        assert httpx.get(f"http://127.0.0.1:{port}/api/viewer").json()["port"] == viser_port
+        assert "<html" in httpx.get(f"http://127.0.0.1:{viser_port}/").text.lower()
+        assert any(f"3-D research view http://127.0.0.1:{viser_port}/" in line for line in lines)
+        pair = None
+        deadline = time.monotonic() + 120
+        while pair is None:
+            assert time.monotonic() < deadline, "no pair within 120 s"
+            response = httpx.get(f"http://127.0.0.1:{port}/api/pairs/next", params={"annotator": "a"})
+            pair = response.json() if response.status_code == 200 else time.sleep(1)
+        shown = httpx.post(f"http://127.0.0.1:{port}/api/viewer/pairs/{pair['pair_id']}").json()
+        assert shown == {"running": True, "port": viser_port, "mode": "pair", "pair_id": pair["pair_id"]}
+    finally:
+        stop(process)
