@@ -362,3 +362,54 @@ def test_serve_runs_the_view_with_live_rollouts_and_pairs(tmp_path):
         assert shown == {"running": True, "port": viser_port, "mode": "pair", "pair_id": pair["pair_id"]}
     finally:
         stop(process)
+
+
+# ---- the other tasks ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("env_name, body", [("push", "object0"), ("pick_and_place", "object0"),
+                                            ("kitchen", "microdoorroot")])
+def test_every_task_draws_its_scene_and_a_demonstration(env_name, body):
+    """Push, pick and place, kitchen: the scripted demonstration as a live rollout. Goals and subgoals
+    are drawn at their first three coordinates (the kitchen's fourth, the door's arc, is not a place),
+    the moving body the task is about is where the replayed physics state puts it."""
+    from trainer.demos import record_demo
+    from trainer.tasks import TASKS
+
+    from app.viewer.rollouts import LiveRollout
+    from app.viewer.view import initial_camera, xyz
+
+    task = TASKS[env_name]
+    demo = record_demo(env_name)
+    k = task.subgoal_period
+    subgoals = demo.achieved[k::k][: task.episode_steps // k] + 0.01  # stand-ins: just off where it went
+    rollout = LiveRollout(env=env_name, episode=1, env_steps=len(demo.action), subgoal_period=k, context=demo.context,
+                          desired_goal=demo.desired_goal, subgoals=subgoals, achieved=demo.achieved,
+                          replay_states=demo.replay_states, success=demo.success)
+    view = ResearchView(env_name, port=0)
+    try:
+        view.playing = False
+        view.push(rollout)
+        nodes = view.server.scene._handle_from_node_name
+        assert nodes["/live"].visible
+        np.testing.assert_allclose(nodes["/live/goal"].position, demo.desired_goal[:3], atol=1e-6)
+        for i, subgoal in enumerate(subgoals):
+            np.testing.assert_allclose(nodes[f"/live/subgoals/{i}"].position, subgoal[:3], atol=1e-6)
+        np.testing.assert_allclose(nodes["/live/path"].points[:, 1], xyz(demo.achieved[1:]), atol=1e-6)
+        lengths = np.linalg.norm(subgoals - demo.achieved[k::k][: len(subgoals)], axis=-1)
+        np.testing.assert_array_equal(nodes["/live/distances"].colors[:, 0], distance_rgb(lengths))
+        # the last step of the demonstration: its block (its door) where the physics state has it
+        view._set_step(len(demo.achieved) - 1)
+        env = view.unwrapped
+        env.set_replay_state(demo.context, demo.desired_goal, demo.replay_states[-1])
+        body_id = env.model.body(body).id
+        groups = [name for name in nodes if name.startswith(f"/bodies/{body}/group")
+                  and hasattr(nodes[name], "batched_positions") and nodes[name].visible]
+        assert groups, f"{body} is not drawn"
+        for name in groups:
+            np.testing.assert_allclose(nodes[name].batched_positions[0], env.data.xpos[body_id], atol=1e-5, err_msg=name)
+        # the viser camera starts where the clips look from, a little further back
+        position, look_at = initial_camera(env.camera)
+        np.testing.assert_allclose(view.server.initial_camera.look_at, look_at, atol=1e-6)
+        assert np.linalg.norm(position - look_at) == pytest.approx(1.3 * env.camera.distance, rel=1e-6)
+    finally:
+        view.stop()

@@ -35,8 +35,9 @@ class TrainConfig:
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
 
-    segment_length: int = 15
-    """higher-level steps per preference segment (15: a whole maze episode, so the teacher sees where it ends)"""
+    segment_length: int = 0
+    """higher-level steps per preference segment; 0: a whole episode, so the teacher sees where it
+    ends (15 on the maze and kitchen, 7 on push and pick and place)"""
     label_budget: int = 1000
     """most labels the scripted teacher gives over the run"""
     feedback_every: int = 10
@@ -92,15 +93,15 @@ class TrainConfig:
             )
         if self.teacher not in TEACHERS:
             raise ConfigError(f"unknown teacher {self.teacher!r}; use --teacher with one of: {', '.join(TEACHERS)}")
-        for name in ("steps", "label_budget", "eval_every", "torch_threads"):
+        for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
-        for name in ("segment_length", "feedback_every", "pairs_per_feedback", "higher_batch_size",
+        for name in ("feedback_every", "pairs_per_feedback", "higher_batch_size",
                      "log_every", "checkpoint_every", "eval_episodes", "higher_hidden", "higher_layers"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
         task = TASKS[self.env]
-        if self.segment_length > task.horizon // task.subgoal_period:
+        if self.segment_steps() > task.horizon // task.subgoal_period:
             raise ConfigError(
                 f"--segment-length {self.segment_length} exceeds the {task.horizon // task.subgoal_period} "
                 f"higher-level steps of a {self.env} episode; pick a smaller one"
@@ -111,6 +112,11 @@ class TrainConfig:
             self.teacher_model.validate()
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
+
+    def segment_steps(self) -> int:
+        """Higher-level steps per preference segment (``segment_length``, 0 resolved to an episode)."""
+        task = TASKS[self.env]
+        return self.segment_length or task.horizon // task.subgoal_period
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -37,6 +37,8 @@ CONFIG = "config.json"
 METRICS = "metrics.csv"
 EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
 TEACHER_NAME = "scripted-teacher"
+LABEL_POLL_SECONDS = 0.5
+"""Between episodes too, the trainer reads new labels at most this often (``Trainer.poll_labels``)."""
 
 
 @dataclasses.dataclass
@@ -153,9 +155,11 @@ class Trainer:
         self.labels_given = 0  # by the in-process teacher, counted against the budget
         self.last_label_id = 0
         self.labels_seen = 0  # every label read from the store, "skip" included
+        self.status_dir: Path | None = None  # where poll_labels reports what it read (train() sets it)
+        self._polled_at = -float("inf")
         self.sent_pairs = False  # this process has sent no pairs yet
         # segments of the last feedback_every episodes; a segment may appear in several pairs
-        self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_length * config.feedback_every)
+        self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_steps() * config.feedback_every)
         self.segment_cache: dict[int, Segment] = {}
         self.recent = {"success": deque(maxlen=config.log_every), "subgoal_distance": deque(maxlen=config.log_every)}
         self.last_losses: dict[str, float] = {}
@@ -211,6 +215,7 @@ class Trainer:
             subgoal, higher_action = self.propose_subgoal(obs, explore)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
+            self.poll_labels()
             for _ in range(self.k):
                 action = self.lower.act(obs["observation"], subgoal, explore=explore)
                 obs, _, _, _, info = env.step(action)
@@ -233,7 +238,7 @@ class Trainer:
     # -- preference data --------------------------------------------------------------------------
     def cut_segments(self, episode: Episode) -> list[Segment]:
         """Non-overlapping segments of ``segment_length`` higher-level steps, with the teacher's measure."""
-        k, length = self.k, self.config.segment_length
+        k, length = self.k, self.config.segment_steps()
         windows = np.arange(self.higher_steps)[:, None] * k + np.arange(k + 1)  # (H, k + 1) step indices
         achieved = episode.achieved[windows]
         progress = self.task.progress(self.env, achieved)  # env still holds this episode's maze and goal
@@ -288,6 +293,17 @@ class Trainer:
             self.preferences.add(first, second, label.p_left)
         return len(labels)
 
+    def poll_labels(self) -> None:
+        """``ingest_labels`` at most every ``LABEL_POLL_SECONDS``, called mid-episode (each subgoal,
+        each SAC update): a label is in the DPO dataset well within 2 s of its 201, however long an
+        episode takes, and ``status.json``'s ``last_label_id`` says so."""
+        now = time.monotonic()
+        if now - self._polled_at < LABEL_POLL_SECONDS:
+            return
+        self._polled_at = now
+        if self.ingest_labels() and self.status_dir is not None:
+            self.write_status(self.status_dir)
+
     def _segment(self, segment_id: int) -> Segment:
         if segment_id not in self.segment_cache:
             self.segment_cache[segment_id] = self.store.segment(segment_id)
@@ -298,6 +314,7 @@ class Trainer:
         """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18)."""
         losses: dict[str, float] = {}
         for _ in range(self.config.n_batches):
+            self.poll_labels()
             demo = None if self.demo_buffer is None else self.demo_buffer.sample(self.config.lower.demo_batch_size, self.rng)
             losses = self.lower.update(self.lower_buffer.sample(self.config.lower.batch_size, self.rng), demo)
             self.sac_updates += 1
@@ -504,6 +521,7 @@ def train(config: TrainConfig, progress: bool = True,
     config.run_dir = str(run_dir)
     store = Store.for_run(run_dir)
     trainer = Trainer(config, store)
+    trainer.status_dir = run_dir
     if trainer.demo is not None:
         trainer.demo.save(run_dir / DEMO_FILE)  # the demonstration this run imitates, to inspect or replay
     if checkpoint is not None:

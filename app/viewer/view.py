@@ -64,6 +64,26 @@ def rgb(rgba: tuple[float, ...]) -> tuple[int, int, int]:
     return tuple(int(round(255 * min(max(c, 0.0), 1.0))) for c in rgba[:3])  # type: ignore[return-value]
 
 
+def xyz(points: np.ndarray) -> np.ndarray:
+    """Where goals and subgoals are drawn: their first three coordinates, a point in metres.
+
+    The maze, push and pick and place goals are exactly that (a ball or block position); the
+    kitchen's are the end effector's position and, fourth, the door's arc length, which is left out
+    of the drawing (it is in the distances, the episode's text and the arm's replayed door)."""
+    return np.asarray(points, np.float32)[..., :3]
+
+
+def initial_camera(camera: mujoco.MjvCamera, zoom_out: float = 1.3) -> tuple[np.ndarray, np.ndarray]:
+    """A free ``MjvCamera`` (the env's clip camera) as viser's (position, look-at), ``zoom_out`` further back.
+
+    MuJoCo's free camera sits ``distance`` behind ``lookat`` along its forward direction
+    (cos el cos az, cos el sin az, sin el), azimuth and elevation in degrees."""
+    azimuth, elevation = np.radians(camera.azimuth), np.radians(camera.elevation)
+    forward = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    look_at = np.array(camera.lookat, np.float64)
+    return look_at - zoom_out * camera.distance * forward, look_at
+
+
 def distance_rgb(distance: np.ndarray) -> np.ndarray:
     """(…, 3) uint8: green at 0 m, yellow at DISTANCE_SCALE / 2, red from DISTANCE_SCALE on."""
     x = np.clip(np.asarray(distance, np.float64) / DISTANCE_SCALE, 0.0, 1.0)
@@ -153,15 +173,16 @@ class TrackNodes:
         for sphere in self.subgoals:
             sphere.scale = 1.0
         self.active = -1
-        self.goal.position = track.desired_goal
+        self.goal.position = xyz(track.desired_goal)
+        subgoals, achieved, reached = xyz(track.subgoals), xyz(track.achieved), xyz(track.reached)
         for i, sphere in enumerate(self.subgoals):
             sphere.visible = i < count
             if i < count:
-                sphere.position = track.subgoals[i]
-        self.path.points = np.stack([track.achieved[:-1], track.achieved[1:]], axis=1)
-        self.distances.points = np.stack([track.subgoals, track.reached], axis=1)
+                sphere.position = subgoals[i]
+        self.path.points = np.stack([achieved[:-1], achieved[1:]], axis=1)
+        self.distances.points = np.stack([subgoals, reached], axis=1)
         self.distances.colors = np.repeat(distance_rgb(track.distances)[:, None], 2, axis=1)
-        self.reached.points = track.reached.astype(np.float32)
+        self.reached.points = reached
         self.reached.colors = distance_rgb(track.distances)
         self.set_step(0)
 
@@ -170,7 +191,7 @@ class TrackNodes:
         if self.track is None:
             return
         step = min(step, self.track.steps - 1)
-        self.ghost.position = self.track.achieved[step]
+        self.ghost.position = xyz(self.track.achieved[step])
         active = min(int(np.searchsorted(self.track.subgoal_steps, step, side="right")) - 1, len(self.track.subgoals) - 1)
         if active != self.active:
             if 0 <= self.active < len(self.subgoals):
@@ -194,6 +215,8 @@ class ResearchView:
         self.env = TASKS[env].make()
         self.env.reset(seed=0)
         self.unwrapped = self.env.unwrapped
+        if hasattr(self.unwrapped, "use_clip_geometry"):  # the kitchen arm's light meshes, as in the clips
+            self.unwrapped.use_clip_geometry()
         self.playback_fps = playback_fps
         self.lock = threading.RLock()  # one writer of the scene at a time (consumer, playback, GUI, API)
         self.stop_event = threading.Event()
@@ -211,8 +234,9 @@ class ResearchView:
         self.curve_lines: list[str] = []  # the figures read from metrics.csv, kept between reads
 
         self.server.scene.set_up_direction("+z")
-        self.server.initial_camera.position = (0.35, 0.75, 1.25)
-        self.server.initial_camera.look_at = (1.3, 0.75, 0.42)
+        position, look_at = initial_camera(self.unwrapped.camera)  # the clips' view, from a little further back
+        self.server.initial_camera.position = tuple(position)
+        self.server.initial_camera.look_at = tuple(look_at)
         with self.server.atomic():
             self.scene = ModelScene(self.server, self.unwrapped.model)
             self.live = TrackNodes(self.server, "/live", rgb(SUBGOAL_RGBA), PATH_RGB, rgb(SUBGOAL_RGBA))
