@@ -54,6 +54,9 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
 
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
 ROLLOUT_QUEUE_SIZE = 2  # episodes in flight to the 3-D view; the trainer drops one when it is full
+TRAINER_NICENESS = 10
+"""``dipper serve``'s trainer process runs this much nicer than the web app: when both want the
+same core, an annotator's request goes first and a gradient step waits (at most milliseconds)."""
 
 
 def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
@@ -61,9 +64,12 @@ def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
 
     With ``rollout_queue`` it sends an episode now and then to the 3-D view (never blocking).
     """
+    import os
+
     from app.viewer import RolloutPublisher
     from trainer.train import train as run_training
 
+    os.nice(TRAINER_NICENESS)
     run_training(config, progress=False, on_episode=None if rollout_queue is None else RolloutPublisher(rollout_queue))
 
 

@@ -38,7 +38,13 @@ class PairQueue:
         self.last_pair_id = 0  # the largest pair id read from the store
         self.last_label_id = 0  # the largest label id read from the store
         self._labellers: dict[int, set[str]] = {}  # pair id -> who labelled it
-        self._unlabelled_from = 0  # position in pairs: every pair before it has a label
+        self._position: dict[int, int] = {}  # pair id -> its position in pairs
+        # The unlabelled pairs, as a union-find over positions: _skip_to[i] == i for an unlabelled
+        # pair, i + 1 once it has a label; _find_unlabelled(i) follows (and shortens) the chain to
+        # the first unlabelled position at or after i. A pair left unlabelled (an annotator who
+        # walked away with its lease) then costs nothing to skip, and each hand-out looks at
+        # the unlabelled pairs leased to others only.
+        self._skip_to: list[int] = []
         self._labelled_from: dict[str, int] = {}  # annotator -> position: they labelled every pair before it
         self._leases: dict[int, Lease] = {}  # pair id -> its latest lease (expired or not)
         self._held: dict[str, Lease] = {}  # annotator -> their latest lease
@@ -48,13 +54,19 @@ class PairQueue:
     def add_pairs(self, rows: Iterable[tuple[int, int, int]]) -> None:
         """Pairs with ids above ``last_pair_id``, in id order."""
         for row in rows:
+            position = len(self.pairs)
             self.pairs.append(tuple(row))
+            self._position[row[0]] = position
+            self._skip_to.append(position + 1 if self._labellers.get(row[0]) else position)
             self.last_pair_id = row[0]
 
     def add_labels(self, rows: Iterable[tuple[int, str]]) -> None:
         """(pair id, annotator) of new labels; each ends that annotator's lease on the pair."""
         for pair_id, annotator in rows:
             self._labellers.setdefault(pair_id, set()).add(annotator)
+            if pair_id in self._position:  # else: marked labelled when the pair is read
+                position = self._position[pair_id]
+                self._skip_to[position] = position + 1
             self._shown.pop((pair_id, annotator), None)
             if self._leases.get(pair_id) is not None and self._leases[pair_id].annotator == annotator:
                 del self._leases[pair_id]
@@ -77,11 +89,10 @@ class PairQueue:
         held = self._held.get(annotator)
         if held is not None and held.leased_until > now:
             return self._lease(dataclasses.replace(held, leased_until=until))
-        self._unlabelled_from = self._skip(self._unlabelled_from, lambda labellers: bool(labellers))
-        mine = self._labelled_from[annotator] = self._skip(self._labelled_from.get(annotator, 0),
-                                                           lambda labellers: annotator in labellers)
-        position = self._first_free(self._unlabelled_from, annotator, now, lambda labellers: not labellers)
+        position = self._first_free_unlabelled(annotator, now)
         if position is None:  # unlabelled pairs left are leased to others, so: pairs they did not label
+            mine = self._labelled_from[annotator] = self._skip(self._labelled_from.get(annotator, 0),
+                                                               lambda labellers: annotator in labellers)
             position = self._first_free(mine, annotator, now, lambda labellers: annotator not in labellers)
         if position is None:
             return None
@@ -103,12 +114,33 @@ class PairQueue:
             position += 1
         return position
 
+    def _find_unlabelled(self, position: int) -> int:
+        """The first unlabelled position at or after ``position`` (``len(pairs)`` if none)."""
+        skip_to, root = self._skip_to, position
+        while root < len(skip_to) and skip_to[root] != root:
+            root = skip_to[root]
+        while position < len(skip_to) and skip_to[position] != root and position != root:  # path compression
+            skip_to[position], position = root, skip_to[position]
+        return root
+
+    def _leased_to_another(self, position: int, annotator: str, now: dt.datetime) -> bool:
+        lease = self._leases.get(self.pairs[position][0])
+        return lease is not None and lease.annotator != annotator and lease.leased_until > now
+
+    def _first_free_unlabelled(self, annotator: str, now: dt.datetime) -> int | None:
+        """The oldest pair nobody labelled that is not leased to another annotator."""
+        position = self._find_unlabelled(0)
+        while position < len(self.pairs):
+            if not self._leased_to_another(position, annotator, now):
+                return position
+            position = self._find_unlabelled(position + 1)
+        return None
+
     def _first_free(self, position: int, annotator: str, now: dt.datetime,
                     wanted: Callable[[set[str]], bool]) -> int | None:
         """The first position from ``position`` on whose pair is ``wanted`` and not leased to another."""
         for position in range(position, len(self.pairs)):
-            lease = self._leases.get(self.pairs[position][0])
-            if lease is not None and lease.annotator != annotator and lease.leased_until > now:
+            if self._leased_to_another(position, annotator, now):
                 continue
             if wanted(self._labellers_at(position)):
                 return position
