@@ -5,24 +5,12 @@ import hashlib
 import json
 import sqlite3
 from contextlib import closing
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from dipper_cli import dipper, small_flags
 
-SMALL = [
-    "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "20",
-    "--higher-hidden", "32", "--higher-layers", "1", "--higher-batch-size", "8",
-    "--segment-length", "3", "--feedback-every", "1", "--pairs-per-feedback", "2",
-    "--eval-every", "2", "--eval-episodes", "1",
-    "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
-]
-
-
-def dipper(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=600,
-                          cwd=Path(__file__).resolve().parent.parent)
+SMALL = small_flags()
 
 
 def folder_digest(folder: Path) -> dict[str, str]:

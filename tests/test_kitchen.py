@@ -4,9 +4,6 @@ env, scripted demonstration, teacher measure, clip, and training through the CLI
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import imageio
 import numpy as np
@@ -15,19 +12,10 @@ import pytest
 from trainer.demos import Demonstration, record_demo
 from trainer.envs.kitchen import GOAL_ANGLE, SUCCESS_ANGLE_TOLERANCE
 from trainer.tasks import TASKS
+from dipper_cli import dipper, small_flags
 
 TASK = TASKS["kitchen"]
-ROOT = Path(__file__).resolve().parent.parent
-SMALL = [
-    "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "4",
-    "--lower.demo-batch-size", "16", "--higher-hidden", "32", "--higher-layers", "1", "--higher-batch-size", "8",
-    "--segment-length", "5", "--feedback-every", "1", "--pairs-per-feedback", "2", "--n-batches", "2",
-    "--eval-every", "2", "--eval-episodes", "1", "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
-]
-
-
-def dipper(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=300, cwd=ROOT)
+SMALL = small_flags(buffer_episodes=4, segment_length=5, demo=True)
 
 
 def windows(achieved: np.ndarray, k: int) -> np.ndarray:

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import imageio
 import numpy as np
@@ -18,19 +15,10 @@ from trainer.demos import Demonstration, record_demo
 from trainer.sac import SACConfig, Transition
 from trainer.tasks import TASKS
 from trainer.train import Trainer
+from dipper_cli import dipper, small_flags
 
 ENVS = ("push", "pick_and_place")
-ROOT = Path(__file__).resolve().parent.parent
-SMALL = [
-    "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "10",
-    "--lower.demo-batch-size", "16", "--higher-hidden", "32", "--higher-layers", "1", "--higher-batch-size", "8",
-    "--segment-length", "7", "--feedback-every", "1", "--pairs-per-feedback", "2", "--n-batches", "2",
-    "--eval-every", "2", "--eval-episodes", "1", "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
-]
-
-
-def dipper(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=300, cwd=ROOT)
+SMALL = small_flags(buffer_episodes=10, segment_length=7, demo=True)
 
 
 def random_rollout(env_name: str, seed: int) -> tuple[object, np.ndarray, bool]:
