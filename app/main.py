@@ -14,6 +14,7 @@ leases live in that process's memory (``db/pair_queue.py``).
 from __future__ import annotations
 
 import datetime as dt
+import gc
 import logging
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -70,6 +71,12 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        # What is loaded by now (FastAPI, SQLAlchemy, MuJoCo and the 3-D view's scene: a few
+        # hundred thousand objects) lives as long as the server: keep it out of the cyclic
+        # collector's way. Under 32 labellers a full collection otherwise stopped the process
+        # for about 140 ms every 1.7 s, the whole tail of the label latency (benchmarks/api.py).
+        gc.collect()
+        gc.freeze()
         if worker is not None:
             worker.start()
         try:

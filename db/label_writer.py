@@ -24,6 +24,9 @@ from db.models import LabelRow, PairRow
 log = logging.getLogger("dipper.db")
 
 MAX_BATCH = 1024  # labels per transaction at most (one INSERT ... VALUES of this many rows)
+CHECKPOINT_SECONDS = 0.5
+"""SQLite: how often a thread of its own copies the WAL back into the database (a PASSIVE checkpoint)."""
+SQLITE_AUTOCHECKPOINT_PAGES = 1000  # SQLite's default, restored on the writer's connection when it stops
 
 LABELS = LabelRow.__table__
 _INSERT = insert(LABELS).returning(LABELS.c.id, sort_by_parameter_order=True)
@@ -46,6 +49,8 @@ class LabelWriter:
         self._on_commit = on_commit
         self._waiting: queue.SimpleQueue[tuple[dict, Future] | None] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
+        self._checkpointer: threading.Thread | None = None
+        self._stopping = threading.Event()
         self._start_lock = threading.Lock()
         self.commits = 0
         """Transactions committed so far (fewer than labels when requests came together)."""
@@ -55,8 +60,13 @@ class LabelWriter:
         raises ``UnknownPairError`` or ``DuplicateLabelError`` (then nothing was stored)."""
         with self._start_lock:
             if self._thread is None:
+                self._stopping.clear()
                 self._thread = threading.Thread(target=self._run, name="dipper-label-writer", daemon=True)
                 self._thread.start()
+                if self._engine.dialect.name == "sqlite":
+                    self._checkpointer = threading.Thread(target=self._checkpoint, name="dipper-wal-checkpoint",
+                                                          daemon=True)
+                    self._checkpointer.start()
         done: Future = Future()
         self._waiting.put((row, done))
         return done
@@ -69,20 +79,53 @@ class LabelWriter:
             self._waiting.put(None)
             self._thread.join()
             self._thread = None
+            self._stopping.set()
+            if self._checkpointer is not None:
+                self._checkpointer.join()
+                self._checkpointer = None
 
     def _run(self) -> None:
+        sqlite = self._engine.dialect.name == "sqlite"
         with self._engine.connect() as connection:
-            while True:
-                batch, stop = [self._waiting.get()], False
-                while len(batch) < MAX_BATCH and not self._waiting.empty():
-                    batch.append(self._waiting.get())
-                if None in batch:
-                    batch.remove(None)
-                    stop = True
-                if batch:
-                    self._store(connection, batch)
-                if stop:
-                    return
+            if sqlite:  # a commit never does a checkpoint's work (and its fsync of the database): _checkpoint does
+                connection.exec_driver_sql("PRAGMA wal_autocheckpoint=0")
+                connection.commit()  # ends SQLAlchemy's autobegun transaction; _store begins its own
+            try:
+                self._serve(connection)
+            finally:
+                if sqlite:
+                    connection.exec_driver_sql(f"PRAGMA wal_autocheckpoint={SQLITE_AUTOCHECKPOINT_PAGES}")
+                    connection.commit()
+
+    def _checkpoint(self) -> None:
+        """Copy committed WAL frames into the database file now and then, off the commit path.
+
+        SQLite's automatic checkpoint runs inside the commit that takes the WAL past 1,000 pages,
+        copying them into the database file and fsyncing it there, so now and then one label batch
+        would wait for that. A PASSIVE checkpoint takes no lock that writers need (it stops at
+        frames a reader still uses), so the writer keeps committing meanwhile.
+        Durability does not depend on it: a commit is on disk once its WAL frames are fsynced.
+        """
+        with self._engine.connect() as connection:
+            while not self._stopping.wait(CHECKPOINT_SECONDS):
+                try:
+                    connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)").all()
+                    connection.commit()
+                except Exception:  # busy or gone: the next round tries again; a commit never waits on it
+                    log.debug("WAL checkpoint skipped", exc_info=True)
+
+    def _serve(self, connection: Connection) -> None:
+        while True:
+            batch, stop = [self._waiting.get()], False
+            while len(batch) < MAX_BATCH and not self._waiting.empty():
+                batch.append(self._waiting.get())
+            if None in batch:
+                batch.remove(None)
+                stop = True
+            if batch:
+                self._store(connection, batch)
+            if stop:
+                return
 
     def _store(self, connection: Connection, batch: list[tuple[dict, Future]]) -> None:
         rows = [row for row, _ in batch]
