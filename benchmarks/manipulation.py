@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 from _common import write_csv
-from maze import read_curve, watch
+from maze import score_run, watch
 
 ROOT = Path(__file__).resolve().parent.parent
 ENVS = ("push", "pick_and_place")
@@ -79,29 +79,10 @@ def main() -> None:
             if processes[run].returncode != 0 and not stopped:
                 print(f"{run}: training failed, see {args.out / f'{run}.log'}", file=sys.stderr)
                 continue
-            evaluation = subprocess.run(
-                [sys.executable, "-m", "app.cli", "eval", "--run-dir", str(run_dir),
-                 "--episodes", str(args.final_eval_episodes), "--seed", str(args.seed + 1)],
-                cwd=ROOT, capture_output=True, text=True,
-            )
-            if evaluation.returncode != 0:  # e.g. stopped at the deadline before its first checkpoint
-                print(f"{run}: eval failed: {evaluation.stderr.strip()[-300:]}", file=sys.stderr)
+            score = score_run(run_dir, args.final_eval_episodes, args.seed + 1, finished[run], peaks.get(run))
+            if score is None:
                 continue
-            score = json.loads(evaluation.stdout.strip().splitlines()[-1])
-            curve = read_curve(run_dir)
-            results.append({
-                "env": env,
-                "algo": algo,
-                "env_steps": score["env_steps"],  # of the checkpoint evaluated
-                "stopped_at_deadline": bool(stopped),
-                "eval_success_rate": score["success_rate"],
-                "subgoal_distance": score["subgoal_distance"],
-                "labels": score["labels"],
-                "wall_time_min": finished[run] / 60,
-                "env_steps_per_s": score["env_steps"] / finished[run],
-                "peak_rss_gb": peaks.get(run, float("nan")),
-                "curve": curve,
-            })
+            results.append({"env": env, "algo": algo, "stopped_at_deadline": bool(stopped), **score})
             print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
 
     write_csv(args.out / "manipulation.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])

@@ -62,6 +62,30 @@ def read_curve(run_dir: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
 
 
+def score_run(run_dir: Path, episodes: int, seed: int, wall_s: float, peak_gb: float | None) -> dict | None:
+    """`dipper eval` of a run's checkpoint on held-out seeds, with its curve, wall time and peak memory
+    (None, said on stderr, when the evaluation fails)."""
+    evaluation = subprocess.run(
+        [sys.executable, "-m", "app.cli", "eval", "--run-dir", str(run_dir), "--episodes", str(episodes),
+         "--seed", str(seed)],
+        cwd=ROOT, capture_output=True, text=True,
+    )
+    if evaluation.returncode != 0:  # e.g. stopped at a deadline before its first checkpoint
+        print(f"{run_dir.name}: eval failed: {evaluation.stderr.strip()[-300:]}", file=sys.stderr)
+        return None
+    score = json.loads(evaluation.stdout.strip().splitlines()[-1])
+    return {
+        "env_steps": score["env_steps"],  # of the checkpoint evaluated
+        "eval_success_rate": score["success_rate"],
+        "subgoal_distance": score["subgoal_distance"],
+        "labels": score["labels"],
+        "wall_time_min": wall_s / 60,
+        "env_steps_per_s": score["env_steps"] / wall_s,
+        "peak_rss_gb": float("nan") if peak_gb is None else peak_gb,
+        "curve": read_curve(run_dir),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=150_000, help="env steps per variant (same budget each)")
@@ -94,24 +118,10 @@ def main() -> None:
             if processes[algo].returncode != 0:
                 print(f"{algo}: training failed, see {args.out / f'maze__{algo}.log'}", file=sys.stderr)
                 continue
-            evaluation = subprocess.run(
-                [sys.executable, "-m", "app.cli", "eval", "--run-dir", str(run_dir),
-                 "--episodes", str(args.final_eval_episodes), "--seed", str(args.seed + 1)],
-                cwd=ROOT, capture_output=True, text=True, check=True,
-            )
-            score = json.loads(evaluation.stdout.strip().splitlines()[-1])
-            curve = read_curve(run_dir)
-            results.append({
-                "algo": algo,
-                "env_steps": int(curve[-1]["env_steps"]),
-                "eval_success_rate": score["success_rate"],
-                "subgoal_distance": score["subgoal_distance"],
-                "labels": score["labels"],
-                "wall_time_min": finished[algo] / 60,
-                "env_steps_per_s": curve[-1]["env_steps"] / finished[algo],
-                "peak_rss_gb": peaks.get(algo, float("nan")),
-                "curve": curve,
-            })
+            score = score_run(run_dir, args.final_eval_episodes, args.seed + 1, finished[algo], peaks.get(algo))
+            if score is None:
+                continue
+            results.append({"algo": algo, **score})
             print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
 
     write_csv(args.out / "maze.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])
