@@ -56,7 +56,7 @@ SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
 ROLLOUT_QUEUE_SIZE = 2  # episodes in flight to the 3-D view; the trainer drops one when it is full
 TRAINER_NICENESS = 10
 """``dipper serve``'s trainer process runs this much nicer than the web app: when both want the
-same core, an annotator's request goes first and a gradient step waits (at most milliseconds)."""
+same core, an annotator's request goes first and a gradient step waits."""
 
 
 def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
