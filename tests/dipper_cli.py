@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -29,3 +30,15 @@ def dipper(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """`dipper ARGS...` as a user runs it, from the repository root; its output captured."""
     return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=timeout,
                           cwd=ROOT)
+
+
+def train_then_eval(env: str, algo: str, steps: int, run_dir: Path, flags: list[str], episodes: int) -> dict:
+    """`dipper train` for ``steps`` env steps, then `dipper eval` of the run; the eval's JSON report.
+
+    Asserts that both commands succeed and that training stopped at ``steps``."""
+    result = dipper("train", "--env", env, "--algo", algo, "--steps", str(steps), "--run-dir", str(run_dir), *flags)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1])["env_steps"] == steps
+    result = dipper("eval", "--run-dir", str(run_dir), "--episodes", str(episodes), "--seed", "1")
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1])

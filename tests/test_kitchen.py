@@ -3,7 +3,6 @@ env, scripted demonstration, teacher measure, clip, and training through the CLI
 
 from __future__ import annotations
 
-import json
 
 import imageio
 import numpy as np
@@ -12,7 +11,7 @@ import pytest
 from trainer.demos import Demonstration, record_demo
 from trainer.envs.kitchen import GOAL_ANGLE, SUCCESS_ANGLE_TOLERANCE
 from trainer.tasks import TASKS
-from dipper_cli import dipper, small_flags
+from dipper_cli import small_flags, train_then_eval
 
 TASK = TASKS["kitchen"]
 SMALL = small_flags(buffer_episodes=4, segment_length=5, demo=True)
@@ -121,12 +120,6 @@ def test_a_clip_renders_and_decodes(tmp_path):
 
 def test_train_and_eval_through_the_cli(tmp_path):
     run_dir = tmp_path / "kitchen"
-    result = dipper("train", "--env", "kitchen", "--algo", "dipper-reparam", "--steps", "450", "--run-dir",
-                    str(run_dir), *SMALL)
-    assert result.returncode == 0, result.stderr
-    assert json.loads(result.stdout.strip().splitlines()[-1])["env_steps"] == 450
+    report = train_then_eval("kitchen", "dipper-reparam", 450, run_dir, SMALL, episodes=1)
     assert Demonstration.load(run_dir / "demo.npz").success
-    result = dipper("eval", "--run-dir", str(run_dir), "--episodes", "1", "--seed", "1")
-    assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["env"] == "kitchen" and report["episodes"] == 1 and 0.0 <= report["success_rate"] <= 1.0

@@ -15,7 +15,7 @@ from trainer.demos import Demonstration, record_demo
 from trainer.sac import SACConfig, Transition
 from trainer.tasks import TASKS
 from trainer.train import Trainer
-from dipper_cli import dipper, small_flags
+from dipper_cli import dipper, small_flags, train_then_eval
 
 ENVS = ("push", "pick_and_place")
 SMALL = small_flags(buffer_episodes=10, segment_length=7, demo=True)
@@ -166,13 +166,8 @@ def test_dipper_demo_writes_the_demonstration_and_refuses_bad_input(tmp_path):
 @pytest.mark.parametrize("env_name, algo", [("push", "dipper-reparam"), ("pick_and_place", "hier")])
 def test_train_and_eval_through_the_cli(env_name, algo, tmp_path):
     run_dir = tmp_path / env_name
-    result = dipper("train", "--env", env_name, "--algo", algo, "--steps", "98", "--run-dir", str(run_dir), *SMALL)
-    assert result.returncode == 0, result.stderr
-    assert json.loads(result.stdout.strip().splitlines()[-1])["env_steps"] == 98
+    report = train_then_eval(env_name, algo, 98, run_dir, SMALL, episodes=2)
     assert Demonstration.load(run_dir / "demo.npz").success
-    result = dipper("eval", "--run-dir", str(run_dir), "--episodes", "2", "--seed", "1")
-    assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["env"] == env_name and report["episodes"] == 2 and 0.0 <= report["success_rate"] <= 1.0
     assert 0.0 < report["subgoal_distance"] < 1.0
 
