@@ -43,6 +43,7 @@ class Segment:
     step_rewards: np.ndarray  # (L,) the scripted teacher's per-step progress measure
     context: np.ndarray  # per-episode constant part of the scene (the maze cells); may be empty
     id: int | None = None
+    behaviour_logp: np.ndarray | None = None  # (L,) log π_U(g_t | s_t) when g_t was proposed (DPO's reference)
 
     @property
     def num_steps(self) -> int:
@@ -54,14 +55,18 @@ class Segment:
         return float(np.sum(self.step_rewards))
 
     _ARRAYS = ("desired_goal", "higher_obs", "subgoals", "achieved", "replay_states", "step_rewards", "context")
+    _OPTIONAL = ("behaviour_logp",)  # absent from segments stored before it existed (and from HIER's)
 
     def arrays_to_bytes(self) -> bytes:
         buffer = io.BytesIO()
-        np.savez(buffer, **{name: getattr(self, name) for name in self._ARRAYS})
+        arrays = {name: getattr(self, name) for name in self._ARRAYS}
+        arrays.update({name: getattr(self, name) for name in self._OPTIONAL if getattr(self, name) is not None})
+        np.savez(buffer, **arrays)
         return buffer.getvalue()
 
     @classmethod
     def from_bytes(cls, payload: bytes, *, id: int, env: str, episode: int, start_step: int) -> "Segment":
         with np.load(io.BytesIO(payload), allow_pickle=False) as arrays:
             fields = {name: arrays[name] for name in cls._ARRAYS}
+            fields.update({name: arrays[name] for name in cls._OPTIONAL if name in arrays.files})
         return cls(env=env, episode=episode, start_step=start_step, id=id, **fields)

@@ -37,10 +37,28 @@ def test_train_writes_metrics_checkpoint_and_labels(trained_run):
     assert (trained_run / "checkpoint.pt").stat().st_size > 0
     assert int(rows[-1]["dpo_updates"]) > 0 and int(rows[-1]["sac_updates"]) == 20
     with closing(sqlite3.connect(trained_run / "dipper.db")) as db:
-        assert db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == 4
+        # same-start pairing: the two episodes are one reset rolled out twice, 5 segments of 3 steps each
+        assert db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == 5
         labels = db.execute("SELECT annotator, preference FROM labels").fetchall()
-    assert len(labels) == 4 and {a for a, _ in labels} == {"scripted-teacher"}
-    assert int(rows[-1]["labels"]) == 4
+    assert len(labels) == 5 and {a for a, _ in labels} == {"scripted-teacher"}
+    assert int(rows[-1]["labels"]) == 5
+    assert rows[-1]["eval_success_rate"] not in ("", "nan")  # the final evaluation
+    assert (trained_run / "tb").is_dir() and any((trained_run / "tb").iterdir())  # TensorBoard events
+
+
+def test_minutes_stops_on_time_with_a_checkpoint_and_a_final_evaluation(tmp_path):
+    run_dir = tmp_path / "timed"
+    result = dipper("train", "--env", "maze", "--steps", "10000000", "--minutes", "0.1", "--run-dir", str(run_dir),
+                    *SMALL)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert 0 < report["env_steps"] < 10_000_000
+    rows = metrics(run_dir)
+    assert float(rows[-1]["wall_time_s"]) < 6 + 30  # 6 s of budget, one episode and the evaluation past it
+    assert int(rows[-1]["env_steps"]) == report["env_steps"] and rows[-1]["eval_success_rate"] not in ("", "nan")
+    import torch
+
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=False)["counters"]["env_steps"] == report["env_steps"]
 
 
 def test_eval_prints_one_json_line(trained_run):
@@ -62,7 +80,8 @@ def test_rerun_resumes_from_the_checkpoint(trained_run):
     assert [int(r["env_steps"]) for r in rows] == [225, 450, 675]  # continued, not restarted
     assert int(rows[-1]["sac_updates"]) == 30
     with closing(sqlite3.connect(trained_run / "dipper.db")) as db:
-        assert db.execute("SELECT COUNT(*) FROM labels").fetchone()[0] == 6
+        # the third episode is the first rollout of a new twin: its pair comes with the fourth
+        assert db.execute("SELECT COUNT(*) FROM labels").fetchone()[0] == 5
 
 
 @pytest.mark.parametrize(

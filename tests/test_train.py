@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -11,15 +12,18 @@ from trainer.sac import SACConfig
 from trainer.train import Trainer
 
 
-def tiny(algo: str, run_dir) -> TrainConfig:
-    return TrainConfig(
-        algo=algo, run_dir=str(run_dir), segment_length=5, feedback_every=1, pairs_per_feedback=3,
-        lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
-        higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1,
-    )
+def tiny(algo: str, run_dir, **changes) -> TrainConfig:
+    """Random pairing of 5-step segments, every label trained on (the tests below say where not)."""
+    return TrainConfig(**{
+        **dict(algo=algo, run_dir=str(run_dir), segment_length=5, feedback_every=1, pairs_per_feedback=3,
+               pairing="random", holdout_share=0.0,
+               lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+               higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1),
+        **changes,
+    })
 
 
-@pytest.mark.parametrize("algo", ["dipper", "dipper-reparam", "dipper-no-v"])
+@pytest.mark.parametrize("algo", ["dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v"])
 def test_dpo_variants_learn_from_stored_labels(algo, tmp_path):
     trainer = Trainer(tiny(algo, tmp_path), Store.for_run(tmp_path))
     before = [p.detach().clone() for p in trainer.policy.parameters()]
@@ -30,6 +34,7 @@ def test_dpo_variants_learn_from_stored_labels(algo, tmp_path):
     assert trainer.dpo_updates == 2 * trainer.config.higher_updates
     assert trainer.sac_updates == 2 * trainer.config.n_batches
     assert trainer.lam == (0.0 if algo == "dipper-no-v" else trainer.config.lam)
+    assert trainer.signed_lam() == (-trainer.lam if algo == "dipper-feasible" else trainer.lam)
     assert any(not torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters()))
     assert math.isfinite(trainer.last_losses["higher_loss"])
 
@@ -75,4 +80,101 @@ def test_labels_are_picked_up_mid_episode_and_reported(tmp_path, monkeypatch):
     trainer.run_episode(trainer.env, trainer.env.reset()[0], explore=True)
     assert polled[0] == 1 and trainer.last_label_id == second
     web.close()
+    trainer.store.close()
+
+
+def test_same_start_pairs_share_maze_start_and_goal_and_differ_in_subgoals(tmp_path):
+    """Each reset is rolled out twice; the two whole-episode segments form one pair, so the clips
+    start from the same maze, start and goal. Both rollouts train the primitive."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="same-start", segment_length=0), Store.for_run(tmp_path))
+    for _ in range(4):
+        trainer.train_episode()
+    assert trainer.store.counts() == {"segments": 4, "pairs": 2, "labels": 2}
+    assert len(trainer.lower_buffer) == 4
+    resets = set()
+    for pair_id in (1, 2):
+        first, second = (trainer.store.segment(i) for i in trainer.store.pair(pair_id))
+        np.testing.assert_array_equal(first.context, second.context)  # the same maze
+        np.testing.assert_array_equal(first.desired_goal, second.desired_goal)
+        np.testing.assert_allclose(first.achieved[0, 0], second.achieved[0, 0], atol=1e-6)  # the same start
+        assert not np.allclose(first.subgoals, second.subgoals)  # two draws of π_U
+        assert first.behaviour_logp.shape == (first.num_steps,) and np.all(np.isfinite(first.behaviour_logp))
+        resets.add((first.context.tobytes(), first.desired_goal.tobytes()))
+    assert len(resets) == 2  # each twin has a reset of its own
+
+
+def test_random_pairs_are_distinct_and_the_first_round_waits(tmp_path):
+    """No pair of segments is sent twice, and the first round waits for enough distinct segments
+    (3 segments make 3 pairs: a round of 4 waits for the second episode)."""
+    trainer = Trainer(tiny("dipper", tmp_path, pairs_per_feedback=4, feedback_every=1), Store.for_run(tmp_path))
+    trainer.train_episode()
+    assert trainer.store.counts()["pairs"] == 0
+    for _ in range(3):
+        trainer.train_episode()
+    pairs = [frozenset(trainer.store.pair(i)) for i in range(1, trainer.store.counts()["pairs"] + 1)]
+    assert len(pairs) >= 8 and len(set(pairs)) == len(pairs)
+    assert all(len(p) == 2 for p in pairs)
+
+
+def test_held_out_pairs_share_no_segment_with_training_pairs(tmp_path):
+    trainer = Trainer(tiny("dipper", tmp_path, holdout_share=0.4, feedback_every=2, pairs_per_feedback=8),
+                      Store.for_run(tmp_path))
+    for _ in range(6):
+        trainer.train_episode()
+    assert len(trainer.held_out) > 0 and len(trainer.preferences) > 0
+    assert not trainer.preferences.segment_ids & trainer.held_out.segment_ids
+    accuracy = trainer.held_out_accuracy()
+    assert math.isnan(accuracy) or 0.0 <= accuracy <= 1.0
+    # the split is a function of the stored labels: a resumed trainer makes the same one
+    again = Trainer(tiny("dipper", tmp_path, holdout_share=0.4, feedback_every=2, pairs_per_feedback=8),
+                    Store.for_run(tmp_path))
+    again.ingest_labels()
+    assert again.held_out.segment_ids == trainer.held_out.segment_ids
+    again.store.close()
+    trainer.store.close()
+
+
+def policy_kl(trainer: Trainer, reference: torch.nn.Module, inputs: torch.Tensor) -> float:
+    from trainer.losses import gaussian_kl
+
+    with torch.no_grad():
+        return float(gaussian_kl(*trainer.policy.gaussian(inputs), *reference.gaussian(inputs)).mean())
+
+
+@pytest.mark.parametrize("steps_per_label", [4.0, 0.0])
+def test_dpo_without_new_labels_stays_at_its_anchor(tmp_path, steps_per_label):
+    """Once the label budget is spent, DPO stops (KL 0 from the policy at that moment) unless
+    ``dpo_steps_per_label`` is 0, where dipper-reparam's feasibility term keeps moving π_U."""
+    import copy
+
+    trainer = Trainer(tiny("dipper-reparam", tmp_path, label_budget=3, dpo_steps_per_label=steps_per_label,
+                           higher_updates=4), Store.for_run(tmp_path))
+    while trainer.labels_given < 3 or trainer.dpo_allowance() > 0:
+        trainer.train_episode()
+    frozen = copy.deepcopy(trainer.policy)
+    inputs = trainer.higher_inputs(torch.randn(64, trainer.state_dim + trainer.task.context_dims),
+                                   torch.randn(64, 3))
+    for _ in range(3):
+        trainer.train_episode()
+    kl = policy_kl(trainer, frozen, inputs)
+    if steps_per_label:
+        assert kl == 0.0
+    else:
+        assert kl > 1e-6
+    trainer.store.close()
+
+
+def test_hier_relabelled_actions_keep_their_subgoal(tmp_path):
+    """HIER's action means the same subgoal whatever goal hindsight puts beside it (lead 5)."""
+    trainer = Trainer(tiny("hier", tmp_path), Store.for_run(tmp_path))
+    episode = trainer.train_episode()
+    np.testing.assert_allclose(trainer.hier_subgoal(episode.higher_actions, episode.achieved[:: trainer.k][:-1]),
+                               episode.subgoals, atol=1e-6)
+    sample = trainer.higher_buffer.sample(256, trainer.rng)
+    relabelled = ~np.all(np.isclose(sample.goal, episode.desired_goal), axis=1)
+    assert relabelled.sum() > 50
+    achieved = sample.obs[:, :3]  # the grip position is the maze's achieved goal
+    subgoals = trainer.hier_subgoal(sample.action[relabelled], achieved[relabelled])
+    distance = np.linalg.norm(subgoals[:, None] - episode.subgoals[None], axis=-1).min(axis=1)
+    assert np.all(distance < 1e-5)  # each one is a subgoal the primitive actually chased
     trainer.store.close()

@@ -10,7 +10,10 @@ from trainer.sac import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
-ALGOS = ("dipper", "dipper-reparam", "dipper-no-v", "hier")
+ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "hier")
+DPO_ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v")
+PAIRINGS = ("same-start", "random")
+REFERENCES = ("behaviour", "none")
 ANCHORS = ("goal", "state", "none")
 TEACHERS = ("scripted", "none")
 
@@ -23,9 +26,10 @@ class ConfigError(ValueError):
 class TrainConfig:
     env: str = "maze"
     """task: maze, push, pick_and_place or kitchen (trainer.tasks.TASKS)"""
-    algo: str = "dipper-reparam"
-    """higher-level learner: dipper (eq. 15), dipper-reparam (eq. 15 + a reparameterised V_L^k
-    term), dipper-no-v (λ = 0) or hier (SAC on the environment reward)"""
+    algo: str = "dipper-feasible"
+    """higher-level learner: dipper (eq. 15 as written, +λΔV), dipper-feasible (the sign eq. 9's
+    π_ref ∝ exp(m V_L) implies, −λΔV), dipper-reparam (eq. 15 + a reparameterised V_L^k term),
+    dipper-no-v (λ = 0) or hier (SAC on the environment reward)"""
     teacher: str = "scripted"
     """who labels pairs: scripted (in-process, B-Pref models) or none (labels come from the store)"""
     steps: int = 50_000
@@ -34,16 +38,23 @@ class TrainConfig:
     """seed of the environment, the networks and the teacher"""
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
+    minutes: float = 0.0
+    """wall-clock budget: stop after this many minutes (or --steps, whichever comes first) with a
+    checkpoint and a final evaluation; 0: no time limit"""
 
     segment_length: int = 0
     """higher-level steps per preference segment; 0: a whole episode, so the teacher sees where it
     ends (15 on the maze and kitchen, 7 on push and pick and place)"""
     label_budget: int = 1000
     """most labels the scripted teacher gives over the run"""
+    pairing: str = "same-start"
+    """how pairs are formed: same-start (every reset is rolled out twice, both rollouts train the
+    primitive, and their segments are paired, so both clips start from the same maze, start and
+    goal) or random (random pairs of the last feedback_every episodes' segments, from different resets)"""
     feedback_every: int = 10
-    """episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
+    """random pairing: episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
-    """pairs formed (and labelled by a scripted teacher) each feedback round, from that round's segments"""
+    """random pairing: distinct pairs formed (and labelled by a scripted teacher) each feedback round"""
     subgoal_anchor: str = "goal"
     """where the higher level's subgoals start from: goal (offsets from the desired goal g*),
     state (offsets from the achieved goal, as HIRO) or none (absolute points in the box)"""
@@ -61,6 +72,19 @@ class TrainConfig:
     """labelled pairs per DPO step"""
     higher_updates: int = 2
     """higher-level gradient steps per episode"""
+    dpo_reference: str = "behaviour"
+    """DPO's reference policy: behaviour (log π_U of each subgoal when it was proposed, stored with
+    the segment) or none (eq. 15 as written: log π_U alone)"""
+    dpo_steps_per_label: float = 4.0
+    """each new label lets the higher level take this many more DPO steps (at most higher_updates
+    per episode), so DPO stops when labels stop instead of over-fitting the old ones; 0: no limit"""
+    dpo_kl: float = 0.0
+    """weight of KL(π_U ‖ π_anchor) per DPO step, π_anchor an EMA of π_U (0: off)"""
+    dpo_anchor_tau: float = 0.01
+    """EMA rate of π_anchor's parameters per DPO step"""
+    holdout_share: float = 0.1
+    """share of labelled pairs kept out of DPO to measure π_U's implied-preference accuracy (their
+    segments are in no training pair)"""
     n_batches: int = 10
     """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle)"""
     lower: SACConfig = dataclasses.field(default_factory=SACConfig)
@@ -91,6 +115,18 @@ class TrainConfig:
             raise ConfigError(
                 f"unknown subgoal anchor {self.subgoal_anchor!r}; use --subgoal-anchor with one of: {', '.join(ANCHORS)}"
             )
+        if self.pairing not in PAIRINGS:
+            raise ConfigError(f"unknown pairing {self.pairing!r}; use --pairing with one of: {', '.join(PAIRINGS)}")
+        if self.dpo_reference not in REFERENCES:
+            raise ConfigError(f"unknown DPO reference {self.dpo_reference!r}; use --dpo-reference with one of: "
+                              f"{', '.join(REFERENCES)}")
+        for name in ("minutes", "dpo_steps_per_label", "dpo_kl", "higher_updates", "n_batches"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
+        if not 0 <= self.holdout_share < 1:
+            raise ConfigError(f"--holdout-share must be in [0, 1); got {self.holdout_share}")
+        if not 0 < self.dpo_anchor_tau <= 1:
+            raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
         if self.teacher not in TEACHERS:
             raise ConfigError(f"unknown teacher {self.teacher!r}; use --teacher with one of: {', '.join(TEACHERS)}")
         for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads"):
@@ -129,7 +165,7 @@ class TrainConfig:
         return cls(lower=lower, teacher_model=teacher_model, **data)
 
     # fields a rerun may change without starting a different experiment
-    RESUMABLE = ("steps", "run_dir", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "torch_threads")
+    RESUMABLE = ("steps", "minutes", "run_dir", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "torch_threads")
 
     def check_same_experiment(self, saved: dict) -> None:
         """A run folder belongs to one experiment; refuse to mix configs in it."""

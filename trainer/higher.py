@@ -43,7 +43,8 @@ class SubgoalPolicy(nn.Module):
         nn.init.uniform_(self.net[-1].weight, -1e-3, 1e-3)
         nn.init.zeros_(self.net[-1].bias)
 
-    def _gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u)."""
         offset, log_std = self.net(inputs).chunk(2, dim=-1)
         mean = offset if anchor is None else self._unsquash(anchor, margin=1e-3) + offset
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
@@ -56,7 +57,7 @@ class SubgoalPolicy(nn.Module):
 
     def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1]."""
-        mean, log_std = self._gaussian(inputs, anchor)
+        mean, log_std = self.gaussian(inputs, anchor)
         u = self._unsquash(subgoal, margin=1e-5)
         gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
         # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
@@ -65,6 +66,6 @@ class SubgoalPolicy(nn.Module):
 
     def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False) -> torch.Tensor:
         """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy."""
-        mean, log_std = self._gaussian(inputs, anchor)
+        mean, log_std = self.gaussian(inputs, anchor)
         u = mean if deterministic else mean + log_std.exp() * torch.randn_like(mean)
         return self._squash(u)

@@ -14,6 +14,8 @@ def dipper_loss(
     preference: torch.Tensor,
     alpha: float,
     lam: float,
+    ref_1: torch.Tensor | None = None,
+    ref_2: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The DIPPER maximum-likelihood objective, eq. 15, with soft labels.
 
@@ -32,7 +34,13 @@ def dipper_loss(
             they do not depend on π_U's parameters: pass them detached (they re-weight pairs, eq. 16).
         preference: (batch,) P(segment 1 preferred) in [0, 1].
         alpha: KL weight α of eq. 5.
-        lam: primitive-regularisation weight λ of eq. 8 (0 gives DIPPER-NO-V).
+        lam: primitive-regularisation weight λ of eq. 8 (0 gives DIPPER-NO-V). Eq. 15 as written
+            adds +λΔV; the sign that eq. 9's π_ref ∝ exp(m V_L) implies is −λΔV (``dipper-feasible``
+            passes −λ, see ``preference_logit``).
+        ref_1, ref_2: optional (batch, steps) log π_ref of the same subgoals (DPO's reference, eq. 4:
+            the behaviour policy's log-probability when the subgoal was proposed); the logit then
+            uses log π_U − log π_ref, so a fixed dataset pulls π_U only as far as σ saturates
+            from where the data was collected.
 
     Returns:
         The scalar loss.
@@ -46,8 +54,44 @@ def dipper_loss(
         raise ValueError(f"preference must have shape (batch,) = ({logp_1.shape[0]},); got {tuple(preference.shape)}")
     if not torch.all((preference >= 0) & (preference <= 1)):  # also catches NaN
         raise ValueError("preference must lie in [0, 1]; drop 'skip' answers before the loss")
-    logit = (alpha * (logp_1 - logp_2) + lam * (v_1 - v_2)).sum(dim=1)  # eq. 15, inside σ
+    logit = preference_logit(logp_1, logp_2, v_1, v_2, alpha, lam, ref_1, ref_2)
     return -(preference * F.logsigmoid(logit) + (1 - preference) * F.logsigmoid(-logit)).mean()
+
+
+def preference_logit(
+    logp_1: torch.Tensor,
+    logp_2: torch.Tensor,
+    v_1: torch.Tensor,
+    v_2: torch.Tensor,
+    alpha: float,
+    lam: float,
+    ref_1: torch.Tensor | None = None,
+    ref_2: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """z of eq. 15 (inside σ): Σ_t α(log π_U¹ − log π_ref¹ − log π_U² + log π_ref²) + λ(V¹ − V²), shape (batch,).
+
+    σ(z) is π_U's implied P(segment 1 preferred); its sign against a strict label is the held-out
+    accuracy the trainer reports. Which way λ points: fitting z to preferences gives
+    α log π_U + λ V ≈ r, i.e. π_U ∝ exp((r − λV)/α), which favours subgoals with *low* V for λ > 0
+    (eq. 15 keeps −λ(−V^k) of eq. 14's −λ(V − V*) after dropping V). Eq. 9 intends
+    π_ref ∝ exp(m V), i.e. r = α log(π_U/π_ref) = α log π_U − λ V: the logit with −λ. ``tests/
+    test_losses.py`` fits both on a 1-D toy and checks which raises E[V] under π_U.
+    """
+    if ref_1 is not None:
+        logp_1 = logp_1 - ref_1
+    if ref_2 is not None:
+        logp_2 = logp_2 - ref_2
+    return (alpha * (logp_1 - logp_2) + lam * (v_1 - v_2)).sum(dim=1)
+
+
+def gaussian_kl(mean_p: torch.Tensor, log_std_p: torch.Tensor, mean_q: torch.Tensor, log_std_q: torch.Tensor) -> torch.Tensor:
+    """KL(p ‖ q) of diagonal Gaussians, summed over the last axis.
+
+    π_U is a Gaussian in the pre-tanh space u; tanh and the box scaling are one bijection for both
+    policies, so this is also the KL between the subgoal distributions.
+    """
+    var_p, var_q = (2 * log_std_p).exp(), (2 * log_std_q).exp()
+    return (log_std_q - log_std_p + (var_p + (mean_p - mean_q) ** 2) / (2 * var_q) - 0.5).sum(dim=-1)
 
 
 def feasibility_loss(resampled_values: torch.Tensor, lam: float) -> torch.Tensor:

@@ -9,6 +9,7 @@ higher level (eq. 15), while the primitive keeps training by SAC whether labels 
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import json
@@ -25,7 +26,7 @@ from db import Segment, Store
 from trainer.config import ConfigError, TrainConfig
 from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import SubgoalPolicy
-from trainer.losses import dipper_loss, feasibility_loss
+from trainer.losses import dipper_loss, feasibility_loss, gaussian_kl, preference_logit
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
 from trainer.status import write_status
@@ -37,6 +38,10 @@ CONFIG = "config.json"
 METRICS = "metrics.csv"
 EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
 TEACHER_NAME = "scripted-teacher"
+DPO_COLUMNS = ("dpo_loss", "feasibility_loss", "kl_loss", "dpo_grad_norm", "feasibility_grad_norm", "kl_grad_norm",
+               "log_std", "policy_value", "strict_share")
+"""Per-DPO-step figures (``Trainer.dpo_step``): each term and its gradient norm, π_U's mean log σ,
+V_L^k(s, mean subgoal of π_U) and the share of strict labels; the last step's go into metrics.csv."""
 LABEL_POLL_SECONDS = 0.5
 """Between episodes too, the trainer reads new labels at most this often (``Trainer.poll_labels``)."""
 
@@ -53,6 +58,7 @@ class Episode:
     replay_states: np.ndarray  # (T + 1, Q) physics states, to replay clips
     subgoals: np.ndarray  # (H, G) g_t in the subgoal box
     higher_actions: np.ndarray  # (H, G) HIER's SAC actions in [-1, 1] (zeros for DIPPER)
+    behaviour_logp: np.ndarray  # (H,) log π_U(g_t | s_t, g*) when g_t was drawn (zeros for HIER)
     success: bool
 
     def subgoal_distance(self, k: int) -> float:
@@ -69,7 +75,9 @@ class PreferenceDataset:
         self.goal: list[np.ndarray] = []  # (2, G)
         self.achieved: list[np.ndarray] = []  # (2, L, G) achieved goal when each subgoal was set
         self.subgoals: list[np.ndarray] = []  # (2, L, G)
+        self.reference: list[np.ndarray] = []  # (2, L) behaviour log π_U (zeros where none was stored)
         self.preference: list[float] = []
+        self.segment_ids: set[int] = set()
 
     def __len__(self) -> int:
         return len(self.preference)
@@ -80,13 +88,29 @@ class PreferenceDataset:
         self.goal.append(np.stack([s.desired_goal for s in pair]))
         self.achieved.append(np.stack([s.achieved[:, 0] for s in pair]))
         self.subgoals.append(np.stack([s.subgoals for s in pair]))
+        self.reference.append(np.stack([s.behaviour_logp if s.behaviour_logp is not None
+                                        else np.zeros(s.num_steps, np.float32) for s in pair]))
         self.preference.append(preference)
+        self.segment_ids.update(s.id for s in pair if s.id is not None)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-        idx = rng.integers(0, len(self), size=batch_size)
+    def strict_share(self) -> float:
+        """Share of labels that are "left" or "right" (not "equal")."""
+        return float(np.mean([p != 0.5 for p in self.preference])) if self.preference else float("nan")
+
+    def batch(self, idx: np.ndarray) -> tuple[np.ndarray, ...]:
         take = lambda items: np.stack([items[i] for i in idx]).astype(np.float32)  # noqa: E731
         preference = np.asarray(self.preference, np.float32)[idx]
-        return take(self.obs), take(self.goal), take(self.achieved), take(self.subgoals), preference
+        return (take(self.obs), take(self.goal), take(self.achieved), take(self.subgoals), take(self.reference),
+                preference)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+        return self.batch(rng.integers(0, len(self), size=batch_size))
+
+
+def is_held_out(pair_id: int, share: float) -> bool:
+    """Whether a labelled pair is kept out of DPO to measure accuracy: a fixed hash of its id, so a
+    resumed run splits the stored labels the same way."""
+    return (pair_id * 2654435761 % 2**32) / 2**32 < share
 
 
 def segment_observations(segment: Segment) -> np.ndarray:
@@ -145,7 +169,10 @@ class Trainer:
             )
             self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.higher_lr)
             self.lam = 0.0 if config.algo == "dipper-no-v" else config.lam
+            # π_anchor of the KL term: an EMA of π_U's parameters (only its copy's forward pass is used)
+            self.anchor_policy = copy.deepcopy(self.policy).requires_grad_(False) if config.dpo_kl > 0 else None
         self.preferences = PreferenceDataset()
+        self.held_out = PreferenceDataset()  # labelled pairs DPO never trains on (accuracy, ``held_out_accuracy``)
         self.teacher = ScriptedTeacher(config.teacher_model, seed=config.seed) if config.teacher == "scripted" else None
 
         self.env_steps = 0
@@ -158,8 +185,17 @@ class Trainer:
         self.status_dir: Path | None = None  # where poll_labels reports what it read (train() sets it)
         self._polled_at = -float("inf")
         self.sent_pairs = False  # this process has sent no pairs yet
-        # segments of the last feedback_every episodes; a segment may appear in several pairs
-        self.candidates: deque[Segment] = deque(maxlen=self.higher_steps // config.segment_steps() * config.feedback_every)
+        # random pairing: segments of the last feedback_every episodes; a segment may appear in
+        # several pairs, a pair of segments only once (sent_keys)
+        window = self.higher_steps // config.segment_steps() * config.feedback_every
+        enough = next(n for n in range(2, 10**6) if n * (n - 1) // 2 >= config.pairs_per_feedback)
+        self.candidates: deque[Segment] = deque(maxlen=max(window, enough))
+        self.sent_keys: set[tuple[tuple[int, int], tuple[int, int]]] = set()
+        # same-start pairing: the reset seed of the twin being rolled out and its first rollout's segments
+        self.twin_seed: int | None = None
+        self.twin_first: list[Segment] = []
+        self.tb = None  # a torch.utils.tensorboard SummaryWriter when train() runs (run_dir/tb)
+        self.last_dpo: dict[str, float] = {}
         self.segment_cache: dict[int, Segment] = {}
         self.recent = {"success": deque(maxlen=config.log_every), "subgoal_distance": deque(maxlen=config.log_every)}
         self.last_losses: dict[str, float] = {}
@@ -187,20 +223,33 @@ class Trainer:
         """The point subgoals are proposed as offsets from (``--subgoal-anchor``)."""
         return {"goal": goal, "state": achieved, "none": None}[self.config.subgoal_anchor]
 
-    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool) -> tuple[np.ndarray, np.ndarray]:
-        """g_t ~ π_U(·|s_t, g*): returns the subgoal and HIER's SAC action in [-1, 1]."""
-        goal = obs["desired_goal"]
-        anchor = self.anchor(goal, obs["achieved_goal"])
+    def hier_subgoal(self, action: np.ndarray, achieved: np.ndarray) -> np.ndarray:
+        """HIER's subgoal for its SAC action in [-1, 1]: an offset from the achieved goal with
+        ``--subgoal-anchor state``, else a point of the box (low + (a + 1) · half).
+
+        Never an offset from g*: hindsight replaces g* in 80 % of HIER's samples while the stored
+        action stays, so an offset from the replaced goal would mean another subgoal than the one
+        the primitive chased. The subgoal depends only on the action and the achieved goal, which
+        relabelling leaves alone (``tests/test_train.py``).
+        """
         half = (self.subgoal_high - self.subgoal_low) / 2
+        base = achieved if self.config.subgoal_anchor == "state" else self.subgoal_low + half
+        return np.clip(base + action * half, self.subgoal_low, self.subgoal_high).astype(np.float32)
+
+    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool) -> tuple[np.ndarray, np.ndarray, float]:
+        """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER)."""
+        goal = obs["desired_goal"]
         if self.config.algo == "hier":
             action = self.higher_sac.act(obs["observation"], goal, explore=explore).astype(np.float32)
-            base = self.subgoal_low + half if anchor is None else anchor  # the same anchors as DIPPER's
-            return np.clip(base + action * half, self.subgoal_low, self.subgoal_high), action
+            return self.hier_subgoal(action, obs["achieved_goal"]), action, 0.0
+        anchor = self.anchor(goal, obs["achieved_goal"])
         anchor_t = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
         with torch.no_grad():
             inputs = self.higher_inputs(obs["observation"], goal)
-            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore).numpy()
-        return subgoal, np.zeros_like(subgoal)
+            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore)
+            logp = float(self.policy.log_prob(inputs, subgoal, anchor_t))
+        subgoal = subgoal.numpy()
+        return subgoal, np.zeros_like(subgoal), logp
 
     def run_episode(self, env, obs: dict, explore: bool) -> Episode:
         """One hierarchical rollout: a subgoal every k steps, k primitive actions toward it."""
@@ -209,12 +258,13 @@ class Trainer:
         context = obs["observation"][self.state_dim :].copy()
         states, achieved, actions, replay = [obs["observation"][: self.state_dim]], [obs["achieved_goal"]], [], []
         replay.append(unwrapped.get_replay_state())
-        subgoals, higher_actions = [], []
+        subgoals, higher_actions, logps = [], [], []
         info = {"is_success": False}
         for _ in range(self.higher_steps):
-            subgoal, higher_action = self.propose_subgoal(obs, explore)
+            subgoal, higher_action, logp = self.propose_subgoal(obs, explore)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
+            logps.append(logp)
             self.poll_labels()
             for _ in range(self.k):
                 action = self.lower.act(obs["observation"], subgoal, explore=explore)
@@ -232,6 +282,7 @@ class Trainer:
             replay_states=np.asarray(replay, np.float32),
             subgoals=np.asarray(subgoals, np.float32),
             higher_actions=np.asarray(higher_actions, np.float32),
+            behaviour_logp=np.asarray(logps, np.float32),
             success=bool(info["is_success"]),
         )
 
@@ -257,20 +308,17 @@ class Trainer:
                     replay_states=episode.replay_states[windows[steps]],
                     step_rewards=progress[steps].astype(np.float32),
                     context=episode.context,
+                    behaviour_logp=None if self.config.algo == "hier" else episode.behaviour_logp[steps],
                 )
             )
         return segments
 
-    def feedback_round(self) -> None:
-        """Send pairs of recent segments to the store; a scripted teacher labels them at once."""
-        if len(self.candidates) < 2:
-            return
-        picks = [self.rng.choice(len(self.candidates), size=2, replace=False)
-                 for _ in range(self.config.pairs_per_feedback)]
-        fresh = sorted({int(i) for pick in picks for i in pick if self.candidates[i].id is None})
-        self.store.add_segments([self.candidates[i] for i in fresh])
-        self.segment_cache.update({self.candidates[i].id: self.candidates[i] for i in fresh})
-        pairs = [(self.candidates[a], self.candidates[b]) for a, b in picks]
+    def send_pairs(self, pairs: list[tuple[Segment, Segment]]) -> None:
+        """Store pairs (and their segments not stored yet); a scripted teacher labels them at once,
+        within its budget."""
+        fresh = list({id(s): s for pair in pairs for s in pair if s.id is None}.values())
+        self.store.add_segments(fresh)
+        self.segment_cache.update({s.id: s for s in fresh})
         pair_ids = self.store.add_pairs([(a.id, b.id) for a, b in pairs])
         self.sent_pairs = True
         if self.teacher is None:
@@ -281,16 +329,45 @@ class Trainer:
             self.store.add_label(pair_id, TEACHER_NAME, self.teacher.label(left.step_rewards, right.step_rewards))
             self.labels_given += 1
 
+    def feedback_round(self) -> None:
+        """Random pairing: distinct pairs of recent segments, none sent before; the first round
+        waits until the segments at hand make ``pairs_per_feedback`` distinct pairs."""
+        n, wanted = len(self.candidates), self.config.pairs_per_feedback
+        if n * (n - 1) // 2 < wanted:
+            return
+        key = lambda s: (s.episode, s.start_step)  # noqa: E731  (unique per segment of this process)
+        unsent = [(i, j) for i in range(n) for j in range(i + 1, n)
+                  if frozenset((key(self.candidates[i]), key(self.candidates[j]))) not in self.sent_keys]
+        if not unsent:
+            return
+        picks = [unsent[c] for c in self.rng.choice(len(unsent), size=min(wanted, len(unsent)), replace=False)]
+        pairs = [(self.candidates[i], self.candidates[j]) if self.rng.random() < 0.5
+                 else (self.candidates[j], self.candidates[i]) for i, j in picks]
+        self.sent_keys.update(frozenset((key(a), key(b))) for a, b in pairs)
+        self.send_pairs(pairs)
+
     def ingest_labels(self) -> int:
-        """Fold every label stored since the last call into the DPO dataset ("skip" is dropped)."""
+        """Fold every label stored since the last call into the DPO dataset ("skip" is dropped).
+
+        A ``holdout_share`` of labelled pairs (a fixed hash of the pair id) goes to ``held_out``
+        instead, and so does every later pair that shares a segment with one of them: no held-out
+        segment is ever in a training pair. A pair that would join the two sets goes to neither.
+        """
         labels = self.store.label_records(self.last_label_id)
         self.labels_seen += len(labels)
         for label in labels:
             self.last_label_id = label.id
             if label.p_left is None:
                 continue
+            ids = {label.segment_1_id, label.segment_2_id}
+            in_train, in_held = bool(ids & self.preferences.segment_ids), bool(ids & self.held_out.segment_ids)
+            if in_train and in_held:
+                continue
             first, second = (self._segment(i) for i in (label.segment_1_id, label.segment_2_id))
-            self.preferences.add(first, second, label.p_left)
+            if in_held or (not in_train and is_held_out(label.pair_id, self.config.holdout_share)):
+                self.held_out.add(first, second, label.p_left)
+            else:
+                self.preferences.add(first, second, label.p_left)
         return len(labels)
 
     def poll_labels(self) -> None:
@@ -320,8 +397,100 @@ class Trainer:
             self.sac_updates += 1
         return {f"lower_{name}": value for name, value in losses.items()}
 
+    def dpo_allowance(self) -> int:
+        """DPO steps the training labels read so far still pay for (``dpo_steps_per_label`` each)."""
+        return max(0, int(len(self.preferences) * self.config.dpo_steps_per_label) - self.dpo_updates)
+
+    def signed_lam(self) -> float:
+        """λ as it enters the logit: eq. 15's +λ, or −λ for ``dipper-feasible`` (π_ref ∝ exp(m V_L),
+        eq. 9; ``trainer.losses.preference_logit`` says why the two differ)."""
+        return -self.lam if self.config.algo == "dipper-feasible" else self.lam
+
+    def dpo_forward(self, batch: tuple[np.ndarray, ...]) -> dict[str, torch.Tensor]:
+        """π_U's log-probabilities, V_L^k and the reference of a batch of labelled pairs (eq. 15's inputs)."""
+        obs, goal, achieved, subgoals, reference, preference = batch
+        size, _, length, obs_dim = obs.shape
+        goal = np.repeat(goal[:, :, None, :], length, axis=2)  # g* at every step: (B, 2, L, G)
+        inputs = self.higher_inputs(obs, goal)  # (B, 2, L, D)
+        anchor = self.anchor(goal, achieved)
+        anchor = None if anchor is None else torch.as_tensor(anchor)
+        subgoals_t = torch.as_tensor(subgoals)
+        flat_obs = torch.as_tensor(obs).reshape(-1, obs_dim)
+        with torch.no_grad():  # eq. 15: V_L^k(s_t, g_t) is a constant weight, not a gradient path
+            values = self.lower.value(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(size, 2, length)
+        return {
+            "inputs": inputs, "anchor": anchor, "flat_obs": flat_obs,
+            "logp": self.policy.log_prob(inputs, subgoals_t, anchor),  # (B, 2, L)
+            "values": values,
+            "reference": torch.as_tensor(reference) if self.config.dpo_reference == "behaviour" else None,
+            "preference": torch.as_tensor(preference),
+        }
+
+    def implied_logits(self, batch: tuple[np.ndarray, ...]) -> torch.Tensor:
+        """z of eq. 15 per pair, as the current π_U and V_L^k see it (σ(z) = P(segment 1 preferred))."""
+        with torch.no_grad():
+            f = self.dpo_forward(batch)
+            ref = (None, None) if f["reference"] is None else (f["reference"][:, 0], f["reference"][:, 1])
+            return preference_logit(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
+                                    self.config.alpha, self.signed_lam(), *ref)
+
+    def held_out_accuracy(self) -> float:
+        """Share of strict held-out labels whose side π_U's implied preference picks (NaN without any)."""
+        strict = np.flatnonzero(np.asarray(self.held_out.preference) != 0.5)
+        if len(strict) == 0:
+            return float("nan")
+        logits = self.implied_logits(self.held_out.batch(strict)).numpy()
+        return float(np.mean((logits > 0) == (np.asarray(self.held_out.preference)[strict] > 0.5)))
+
+    def dpo_step(self) -> dict[str, float]:
+        """One gradient step of eq. 15 (+ the reparameterised feasibility term for ``dipper-reparam``,
+        + α_KL · KL(π_U ‖ π_anchor) with ``--dpo-kl``), with the figures a researcher watches."""
+        f = self.dpo_forward(self.preferences.sample(self.config.higher_batch_size, self.rng))
+        logp, values, ref = f["logp"], f["values"], f["reference"]
+        terms = {"dpo": dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], f["preference"],
+                                    self.config.alpha, self.signed_lam(),
+                                    *((None, None) if ref is None else (ref[:, 0], ref[:, 1])))}
+        mean, log_std = self.policy.gaussian(f["inputs"], f["anchor"])
+        if self.config.algo == "dipper-reparam":
+            resampled = self.policy.sample(f["inputs"], f["anchor"]).reshape(-1, self.subgoal_low.shape[0])
+            terms["feasibility"] = feasibility_loss(self.lower.value(f["flat_obs"], resampled), self.lam)
+        if self.anchor_policy is not None:
+            with torch.no_grad():
+                anchor_mean, anchor_log_std = self.anchor_policy.gaussian(f["inputs"], f["anchor"])
+            terms["kl"] = self.config.dpo_kl * gaussian_kl(mean, log_std, anchor_mean, anchor_log_std).mean()
+        params = list(self.policy.parameters())
+        grads = {name: torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+                 for name, term in terms.items()}
+        stats = {f"{name}_loss": float(term.detach()) for name, term in terms.items()}
+        for name, grad in grads.items():
+            stats[f"{name}_grad_norm"] = float(torch.sqrt(sum((g**2).sum() for g in grad if g is not None)))
+        self.policy_optimizer.zero_grad(set_to_none=True)
+        for i, param in enumerate(params):
+            parts = [grad[i] for grad in grads.values() if grad[i] is not None]
+            param.grad = sum(parts) if parts else None
+        self.policy_optimizer.step()
+        if self.anchor_policy is not None:
+            with torch.no_grad():
+                for target, source in zip(self.anchor_policy.parameters(), params):
+                    target.lerp_(source, self.config.dpo_anchor_tau)
+        with torch.no_grad():
+            subgoal = self.policy.sample(f["inputs"], f["anchor"], deterministic=True)
+            stats["policy_value"] = float(self.lower.value(f["flat_obs"], subgoal.reshape(-1, subgoal.shape[-1])).mean())
+        stats["log_std"] = float(log_std.detach().mean())
+        stats["higher_loss"] = sum(stats[f"{name}_loss"] for name in terms)
+        stats["strict_share"] = self.preferences.strict_share()
+        self.dpo_updates += 1
+        if self.tb is not None:
+            for name, value in stats.items():
+                self.tb.add_scalar(f"dpo/{name}", value, self.dpo_updates)
+        return stats
+
     def higher_update(self) -> dict[str, float]:
-        """DIPPER on labelled pairs (Algorithm 1, lines 10–14, eq. 15), or SAC for HIER."""
+        """DIPPER on labelled pairs (Algorithm 1, lines 10–14, eq. 15), or SAC for HIER.
+
+        At most ``higher_updates`` DPO steps per episode, and (``dpo_steps_per_label`` > 0) only as
+        many as the labels read so far pay for: with no new labels the higher level stops moving.
+        """
         if self.config.algo == "hier":
             losses: dict[str, float] = {}
             for _ in range(self.config.higher_updates):
@@ -329,33 +498,39 @@ class Trainer:
             return {f"higher_{name}": value for name, value in losses.items()}
         if len(self.preferences) == 0:
             return {}
-        loss_value = 0.0
-        for _ in range(self.config.higher_updates):
-            obs, goal, achieved, subgoals, preference = self.preferences.sample(self.config.higher_batch_size, self.rng)
-            batch, _, length, obs_dim = obs.shape
-            goal = np.repeat(goal[:, :, None, :], length, axis=2)  # g* at every step: (B, 2, L, G)
-            inputs = self.higher_inputs(obs, goal)  # (B, 2, L, D)
-            anchor = self.anchor(goal, achieved)
-            anchor = None if anchor is None else torch.as_tensor(anchor)
-            subgoals_t = torch.as_tensor(subgoals)
-            logp = self.policy.log_prob(inputs, subgoals_t, anchor)  # (B, 2, L)
-            flat_obs = torch.as_tensor(obs).reshape(-1, obs_dim)
-            with torch.no_grad():  # eq. 15: V_L^k(s_t, g_t) is a constant weight, not a gradient path
-                values = self.lower.value(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(batch, 2, length)
-            loss = dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], torch.as_tensor(preference),
-                               self.config.alpha, self.lam)
-            if self.config.algo == "dipper-reparam":
-                resampled = self.policy.sample(inputs, anchor).reshape(-1, subgoals.shape[-1])
-                loss = loss + feasibility_loss(self.lower.value(flat_obs, resampled), self.lam)
-            self.policy_optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            self.policy_optimizer.step()
-            self.dpo_updates += 1
-            loss_value = float(loss.detach())
-        return {"higher_loss": loss_value}
+        steps = self.config.higher_updates
+        if self.config.dpo_steps_per_label > 0:
+            steps = min(steps, self.dpo_allowance())
+        for _ in range(steps):
+            self.last_dpo = self.dpo_step()
+        return {"higher_loss": self.last_dpo["higher_loss"]} if steps else {}
+
+    def reset_env(self) -> dict:
+        """The next training reset: with same-start pairing, each reset seed is used twice in a row
+        (a twin), drawn below ``EVAL_SEED_BASE`` so training never sees an evaluation maze."""
+        if self.config.pairing != "same-start":
+            return self.env.reset()[0]
+        if self.twin_seed is None:
+            self.twin_seed = int(self.rng.integers(EVAL_SEED_BASE))
+        return self.env.reset(seed=self.twin_seed)[0]
+
+    def collect_pairs(self, segments: list[Segment]) -> None:
+        """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first
+        (left and right drawn at random); random pairing: a feedback round every feedback_every episodes."""
+        if self.config.pairing == "same-start":
+            if not self.twin_first:
+                self.twin_first = segments
+                return
+            pairs = [(a, b) if self.rng.random() < 0.5 else (b, a) for a, b in zip(self.twin_first, segments)]
+            self.twin_first, self.twin_seed = [], None
+            self.send_pairs(pairs)
+            return
+        self.candidates.extend(segments)
+        if self.episodes % self.config.feedback_every == 0 or not self.sent_pairs:
+            self.feedback_round()  # the first round comes as soon as there are enough distinct segments
 
     def train_episode(self) -> Episode:
-        obs, _ = self.env.reset()
+        obs = self.reset_env()
         episode = self.run_episode(self.env, obs, explore=True)
         self.env_steps += len(episode.action)
 
@@ -373,10 +548,9 @@ class Trainer:
             sample = self.higher_buffer.sample(self.higher_steps, self.rng)
             self.higher_sac.update_normalizers(sample.obs, sample.goal)
 
-        self.candidates.extend(self.cut_segments(episode))
+        segments = self.cut_segments(episode)
         self.episodes += 1
-        if self.episodes % self.config.feedback_every == 0 or not self.sent_pairs:
-            self.feedback_round()  # the first round comes as soon as two segments exist
+        self.collect_pairs(segments)
         self.ingest_labels()
         self.last_losses = {**self.lower_update(), **self.higher_update()} or self.last_losses
         self.recent["success"].append(float(episode.success))
@@ -413,6 +587,8 @@ class Trainer:
         else:
             state["policy"] = self.policy.state_dict()
             state["policy_optimizer"] = self.policy_optimizer.state_dict()
+            if self.anchor_policy is not None:
+                state["anchor_policy"] = self.anchor_policy.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -426,6 +602,8 @@ class Trainer:
         else:
             self.policy.load_state_dict(state["policy"])
             self.policy_optimizer.load_state_dict(state["policy_optimizer"])
+            if self.anchor_policy is not None:
+                self.anchor_policy.load_state_dict(state["anchor_policy"])
         self.ingest_labels()  # every stored label, so the DPO dataset is whole again
         self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
 
@@ -477,6 +655,11 @@ class Trainer:
             "higher_loss": self.last_losses.get("higher_loss", self.last_losses.get("higher_critic_loss", float("nan"))),
             "wall_time_s": elapsed,
             "env_steps_per_s": (self.env_steps - steps_at_start) / max(elapsed, 1e-9),
+            # the learner's insides (DIPPER variants; NaN for HIER and before the first DPO step)
+            **{name: self.last_dpo.get(name, float("nan")) for name in DPO_COLUMNS},
+            "train_pairs": len(self.preferences),
+            "held_out_pairs": len(self.held_out),
+            "held_out_accuracy": float("nan") if self.config.algo == "hier" else self.held_out_accuracy(),
         }
 
 
@@ -509,7 +692,9 @@ def prepare_run_dir(config: TrainConfig) -> tuple[Path, dict | None]:
 
 def train(config: TrainConfig, progress: bool = True,
           on_episode: Callable[[Trainer, Episode], None] | None = None) -> Trainer:
-    """Train until ``config.steps`` env steps, resuming from the run folder's checkpoint.
+    """Train until ``config.steps`` env steps or ``config.minutes`` of wall time, resuming from the
+    run folder's checkpoint; ends with a checkpoint and an evaluation (``eval_episodes``) whose
+    figures are the last row of metrics.csv. Scalars also go to TensorBoard in ``run_dir/tb``.
 
     ``on_episode(trainer, episode)`` is called after every training episode (``dipper serve`` sends
     some of them to the 3-D view with it); it must return at once.
@@ -527,30 +712,42 @@ def train(config: TrainConfig, progress: bool = True,
     if checkpoint is not None:
         trainer.load_state_dict(checkpoint)
         trainer.load_buffers(run_dir / REPLAY)
+    from torch.utils.tensorboard import SummaryWriter
+
+    trainer.tb = SummaryWriter(str(run_dir / "tb"))
     metrics_path = run_dir / METRICS
     writer_file = metrics_path.open("a", newline="")
     writer: csv.DictWriter | None = None
     started, steps_at_start = time.perf_counter(), trainer.env_steps
+    deadline = started + config.minutes * 60 if config.minutes else float("inf")
+
+    def log_row() -> dict[str, float]:
+        nonlocal writer
+        row = trainer.metrics_row(started, steps_at_start)
+        if writer is None:
+            writer = csv.DictWriter(writer_file, fieldnames=list(row))
+            if metrics_path.stat().st_size == 0:
+                writer.writeheader()
+        writer.writerow(row)
+        writer_file.flush()
+        for name, value in row.items():
+            trainer.tb.add_scalar(f"train/{name}", value, trainer.env_steps)
+        return row
 
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
                TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, disable=not progress, transient=False) as bar:
         task_id = bar.add_task(f"{config.env} {config.algo}", total=config.steps, completed=trainer.env_steps, status="")
-        while trainer.env_steps < config.steps:
+        while trainer.env_steps < config.steps and time.perf_counter() < deadline:
             episode = trainer.train_episode()
             if on_episode is not None:
                 on_episode(trainer, episode)
             trainer.write_status(run_dir)
             if config.eval_every and trainer.episodes % config.eval_every == 0:
                 trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)
-            if trainer.episodes % config.log_every == 0 or trainer.env_steps >= config.steps:
-                row = trainer.metrics_row(started, steps_at_start)
-                if writer is None:
-                    writer = csv.DictWriter(writer_file, fieldnames=list(row))
-                    if metrics_path.stat().st_size == 0:
-                        writer.writeheader()
-                writer.writerow(row)
-                writer_file.flush()
+            last = trainer.env_steps >= config.steps or time.perf_counter() >= deadline  # its row comes after the final eval
+            if trainer.episodes % config.log_every == 0 and not last:
+                row = log_row()
                 status = (f"labels {row['labels']}  success {row['train_success_rate']:.2f}  "
                           f"eval {row['eval_success_rate']:.2f}  "
                           f"critic {row['lower_critic_loss']:.3f}  higher {row['higher_loss']:.3f}")
@@ -560,6 +757,10 @@ def train(config: TrainConfig, progress: bool = True,
             if trainer.episodes % config.checkpoint_every == 0:
                 trainer.save(run_dir)
     trainer.save(run_dir)
+    if trainer.env_steps > steps_at_start:  # this call trained: a final evaluation, the last row
+        trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)
+        log_row()
+    trainer.tb.close()
     writer_file.close()
     store.close()  # the last connection folds the WAL back into dipper.db
     return trainer

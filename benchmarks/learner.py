@@ -1,0 +1,169 @@
+"""Does preference learning work? DIPPER variants beside HIER over seeds, each on a wall-clock budget.
+
+Every cell (a variant × a seed) trains through the real CLI (`dipper train --minutes M`, scripted
+teacher, the same label budget and extra flags for all) with one torch thread; ``--jobs`` cells
+run at once (2 on this 2-core machine: one core each). The last checkpoint of each is scored by
+`dipper eval` on ``--final-eval-episodes`` held-out seeds (evaluation seeds start at 1,000,000;
+training resets never use them). Per variant: mean success over seeds with a 95 % bootstrap
+interval (10,000 resamples of the seeds), success curves with a band (min–max over seeds) in a PNG,
+and a Markdown table to paste into the README.
+
+    python benchmarks/learner.py --env maze --minutes 10 --seeds 0 1 2 -- --lower.hidden 256 ...
+    python benchmarks/learner.py --env maze --minutes 1 --seeds 0 --variants dipper   # a smoke run
+
+A variant is a name and the `dipper train` flags that make it (``VARIANTS``); ``before`` is the
+trainer's configuration before issue 9 (dipper-reparam, random pairs from different resets, no DPO
+reference, DPO steps on old labels without end).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+from _common import write_csv
+from maze import read_curve, score_run
+
+ROOT = Path(__file__).resolve().parent.parent
+VARIANTS: dict[str, list[str]] = {
+    "dipper": [],  # the defaults (`dipper train --env E` with no other flags)
+    "dipper-eq15": ["--algo", "dipper"],
+    "dipper-reparam": ["--algo", "dipper-reparam"],
+    "dipper-no-v": ["--algo", "dipper-no-v"],
+    "hier": ["--algo", "hier"],
+    "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
+               "--dpo-steps-per-label", "0", "--holdout-share", "0"],
+}
+
+
+def bootstrap_interval(values: list[float], rng: np.random.Generator, resamples: int = 10_000) -> tuple[float, float]:
+    """95 % percentile bootstrap interval of the mean of ``values`` (resampling the seeds)."""
+    values = np.asarray(values, float)
+    means = values[rng.integers(0, len(values), size=(resamples, len(values)))].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="maze")
+    parser.add_argument("--variants", nargs="+", default=["dipper", "hier", "dipper-no-v", "before"], choices=VARIANTS)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--minutes", type=float, default=45.0, help="wall-clock budget of each cell")
+    parser.add_argument("--steps", type=int, default=10_000_000, help="env-step cap of each cell")
+    parser.add_argument("--label-budget", type=int, default=1000)
+    parser.add_argument("--jobs", type=int, default=2, help="cells trained at once (one core each)")
+    parser.add_argument("--eval-every", type=int, default=50, help="episodes between the curve's eval points")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--final-eval-episodes", type=int, default=100, help="held-out seeds for the final score")
+    parser.add_argument("--eval-seed", type=int, default=77, help="`dipper eval --seed` of the final score")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learner")
+    parser.add_argument("extra", nargs="*", help="more `dipper train` flags for every cell, after --")
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    cells = [(variant, seed) for seed in args.seeds for variant in args.variants]
+    pending, running, results = list(cells), {}, []
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            variant, seed = pending.pop(0)
+            name = f"{args.env}__{variant}__{seed}"
+            run_dir = args.out / name
+            shutil.rmtree(run_dir, ignore_errors=True)
+            command = [sys.executable, "-m", "app.cli", "train", "--env", args.env, "--seed", str(seed),
+                       "--run-dir", str(run_dir), "--teacher", "scripted", "--steps", str(args.steps),
+                       "--minutes", str(args.minutes), "--label-budget", str(args.label_budget),
+                       "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
+                       "--torch-threads", "1", *VARIANTS[variant], *args.extra]
+            log = (args.out / f"{name}.log").open("w")
+            process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=log)
+            running[name] = {"variant": variant, "seed": seed, "process": process, "started": time.perf_counter(),
+                             "peak": 0.0, "run_dir": run_dir}
+            print(f"started {name}", flush=True)
+        time.sleep(1.0)
+        for name, cell in list(running.items()):
+            process = cell["process"]
+            if process.poll() is None:
+                try:
+                    cell["peak"] = max(cell["peak"], psutil.Process(process.pid).memory_info().rss / 2**30)
+                except psutil.NoSuchProcess:
+                    pass
+                continue
+            del running[name]
+            wall = time.perf_counter() - cell["started"]
+            if process.returncode != 0:
+                print(f"{name}: training failed (exit {process.returncode}), see {args.out / (name + '.log')}",
+                      file=sys.stderr)
+                continue
+            score = score_run(cell["run_dir"], args.final_eval_episodes, args.eval_seed, wall, cell["peak"])
+            if score is not None:
+                results.append({"env": args.env, "variant": cell["variant"], "seed": cell["seed"], **score})
+                print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
+
+    write_csv(args.out / f"{args.env}.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])
+    summary = summarise(results, args)
+    (args.out / f"{args.env}_summary.md").write_text(summary)
+    print(summary)
+    plot(results, args.out / f"{args.env}.png", args.env)
+    print(f"wrote {args.out / (args.env + '_summary.md')} and {args.out / (args.env + '.png')}")
+
+
+def summarise(results: list[dict], args: argparse.Namespace) -> str:
+    rng = np.random.default_rng(0)
+    lines = [f"{args.env}, {args.minutes:g} min per cell, {args.jobs} cells at once, ≤ {args.label_budget} labels, "
+             f"last checkpoint on {args.final_eval_episodes} held-out seeds; flags for all: "
+             f"`{' '.join(args.extra) or '(defaults)'}`", "",
+             "| variant | seeds | success mean | 95 % bootstrap CI | per seed | env steps (mean) | labels (mean) | subgoal distance (m) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for variant in args.variants:
+        rows = [r for r in results if r["variant"] == variant]
+        if not rows:
+            continue
+        success = [r["eval_success_rate"] for r in rows]
+        low, high = bootstrap_interval(success, rng)
+        lines.append(f"| {variant} | {len(rows)} | {np.mean(success):.3f} | [{low:.3f}, {high:.3f}] | "
+                     f"{', '.join(f'{s:.2f}' for s in success)} | {np.mean([r['env_steps'] for r in rows]):,.0f} | "
+                     f"{np.mean([r['labels'] for r in rows]):,.0f} | {np.mean([r['subgoal_distance'] for r in rows]):.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: list[dict], path: Path, env: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (success_ax, accuracy_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    for variant in dict.fromkeys(r["variant"] for r in results):
+        curves = []
+        for r in (r for r in results if r["variant"] == variant):
+            rows = [row for row in r["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
+            curves.append((np.array([row["env_steps"] for row in rows]), np.array([row["eval_success_rate"] for row in rows]),
+                           np.array([row["env_steps"] for row in r["curve"]]),
+                           np.array([row.get("held_out_accuracy", np.nan) for row in r["curve"]])))
+        end = min(c[0][-1] for c in curves if len(c[0]))
+        grid = np.linspace(0, end, 50)
+        success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
+        line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
+        success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
+        for steps, _, acc_steps, accuracy in ([c for c in curves] if variant != "hier" else []):
+            ok = ~np.isnan(accuracy)
+            accuracy_ax.plot(acc_steps[ok], accuracy[ok], color=line.get_color(), alpha=0.6)
+    success_ax.set(xlabel="env steps", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),
+                   title=f"{env}: mean over seeds, band = min–max")
+    accuracy_ax.set(xlabel="env steps", ylabel="held-out pair accuracy of π_U's implied preference", ylim=(0, 1),
+                    title="one line per seed")
+    accuracy_ax.axhline(0.5, color="grey", lw=0.5)
+    success_ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main()
