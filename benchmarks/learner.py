@@ -39,7 +39,7 @@ VARIANTS: dict[str, list[str]] = {
     "dipper-no-v": ["--algo", "dipper-no-v"],
     "hier": ["--algo", "hier"],
     "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
-               "--dpo-steps-per-label", "0", "--holdout-share", "0"],
+               "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
 }
 
 

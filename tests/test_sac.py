@@ -305,3 +305,18 @@ def test_state_dict_round_trip_gives_identical_behaviour() -> None:
     batch = buffer.sample(32, np.random.default_rng(4))
     assert restored.update(batch) == agent.update(batch)  # optimiser state and sampling noise too
     np.testing.assert_array_equal(restored.act(obs, goal, explore=False), agent.act(obs, goal, explore=False))
+
+
+def test_acting_noise_repeats_under_one_seed_and_leaves_learning_generators_alone():
+    sac = GoalSAC(4, 2, 2, SACConfig(hidden=8, layers=1, batch_size=8), seed=0)
+    obs, goal = np.zeros((16, 4), np.float32), np.ones((16, 2), np.float32)
+    before = sac.generator.get_state().clone(), sac.rng.bit_generator.state
+    with sac.acting_noise(7):
+        a = sac.act(obs, goal, explore=True)
+    with sac.acting_noise(7):
+        b = sac.act(obs, goal, explore=True)
+    with sac.acting_noise(8):
+        c = sac.act(obs, goal, explore=True)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    assert torch.equal(sac.generator.get_state(), before[0]) and sac.rng.bit_generator.state == before[1]

@@ -178,3 +178,19 @@ def test_hier_relabelled_actions_keep_their_subgoal(tmp_path):
     distance = np.linalg.norm(subgoals[:, None] - episode.subgoals[None], axis=-1).min(axis=1)
     assert np.all(distance < 1e-5)  # each one is a subgoal the primitive actually chased
     trainer.store.close()
+
+
+@pytest.mark.parametrize("noise", ["common", "independent"])
+def test_twins_share_the_primitives_exploration_noise(tmp_path, noise, monkeypatch):
+    """With --twin-noise common, the two rollouts of a twin differ only through π_U's subgoals: with
+    π_U made deterministic they are the same rollout; with independent noise they are not."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="same-start", segment_length=0, twin_noise=noise),
+                      Store.for_run(tmp_path))
+    propose = trainer.propose_subgoal
+    monkeypatch.setattr(trainer, "propose_subgoal", lambda obs, explore: propose(obs, explore=False))
+    first = trainer.twin_rollout(trainer.reset_env())
+    second = trainer.twin_rollout(trainer.reset_env())  # the same twin: its seed is kept until it is paired
+    np.testing.assert_array_equal(first.subgoals[0], second.subgoals[0])
+    same = np.allclose(first.achieved, second.achieved, atol=1e-6)
+    assert same == (noise == "common")
+    trainer.store.close()

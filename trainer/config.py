@@ -51,6 +51,9 @@ class TrainConfig:
     """how pairs are formed: same-start (every reset is rolled out twice, both rollouts train the
     primitive, and their segments are paired, so both clips start from the same maze, start and
     goal) or random (random pairs of the last feedback_every episodes' segments, from different resets)"""
+    twin_noise: str = "common"
+    """same-start pairing: common (both rollouts of a twin get the same primitive exploration noise,
+    so they differ by π_U's subgoals) or independent"""
     feedback_every: int = 10
     """random pairing: episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
@@ -66,6 +69,9 @@ class TrainConfig:
     """width of the higher-level policy's hidden layers (A.2.1: 512)"""
     higher_layers: int = 3
     """hidden layers of the higher-level policy (A.2.1: 3)"""
+    higher_init_log_std: float = -1.0
+    """π_U's log σ at the start (pre-tanh): 0 spreads the first subgoals over most of the box, −1.5
+    keeps them within a few cm of the anchor"""
     higher_lr: float = 1e-3
     """learning rate of the higher level (A.2.1 pi_lr)"""
     higher_batch_size: int = 64
@@ -78,8 +84,9 @@ class TrainConfig:
     dpo_steps_per_label: float = 4.0
     """each new label lets the higher level take this many more DPO steps (at most higher_updates
     per episode), so DPO stops when labels stop instead of over-fitting the old ones; 0: no limit"""
-    dpo_kl: float = 0.0
-    """weight of KL(π_U ‖ π_anchor) per DPO step, π_anchor an EMA of π_U (0: off)"""
+    dpo_kl: float = 1.0
+    """weight of KL(π_U ‖ π_anchor) per DPO step, π_anchor an EMA of π_U (0: off); without it DPO
+    widened π_U from log σ −1.5 to +0.35 within 20 labels and eval success fell to 0 (maze pilot)"""
     dpo_anchor_tau: float = 0.01
     """EMA rate of π_anchor's parameters per DPO step"""
     holdout_share: float = 0.1
@@ -117,6 +124,8 @@ class TrainConfig:
             )
         if self.pairing not in PAIRINGS:
             raise ConfigError(f"unknown pairing {self.pairing!r}; use --pairing with one of: {', '.join(PAIRINGS)}")
+        if self.twin_noise not in ("common", "independent"):
+            raise ConfigError(f"unknown twin noise {self.twin_noise!r}; use --twin-noise common or independent")
         if self.dpo_reference not in REFERENCES:
             raise ConfigError(f"unknown DPO reference {self.dpo_reference!r}; use --dpo-reference with one of: "
                               f"{', '.join(REFERENCES)}")

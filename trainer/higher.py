@@ -31,7 +31,8 @@ class SubgoalPolicy(nn.Module):
     trainer owns the normaliser, saved in its checkpoints).
     """
 
-    def __init__(self, input_dim: int, subgoal_low: np.ndarray, subgoal_high: np.ndarray, hidden: int, layers: int):
+    def __init__(self, input_dim: int, subgoal_low: np.ndarray, subgoal_high: np.ndarray, hidden: int, layers: int,
+                 init_log_std: float = 0.0):
         super().__init__()
         low = torch.as_tensor(subgoal_low, dtype=torch.float32)
         high = torch.as_tensor(subgoal_high, dtype=torch.float32)
@@ -39,9 +40,10 @@ class SubgoalPolicy(nn.Module):
         self.register_buffer("half_range", (high - low) / 2)
         self.subgoal_dim = int(low.shape[0])
         self.net = mlp(input_dim, 2 * self.subgoal_dim, hidden, layers)
-        # a near-zero last layer: the first subgoals are the anchor (or the box centre) with σ = 1 in u
+        # a near-zero last layer: the first subgoals are the anchor (or the box centre) with σ = e^init_log_std in u
         nn.init.uniform_(self.net[-1].weight, -1e-3, 1e-3)
         nn.init.zeros_(self.net[-1].bias)
+        nn.init.constant_(self.net[-1].bias[self.subgoal_dim :], init_log_std)
 
     def gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u)."""

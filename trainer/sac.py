@@ -401,6 +401,19 @@ class GoalSAC:
         log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
         return torch.tanh(u), (gaussian_log_prob - log_det).sum(dim=-1)
 
+    @contextlib.contextmanager
+    def acting_noise(self, seed: int) -> Iterator[None]:
+        """Draw exploration noise from fresh generators seeded with ``seed`` inside the block (the
+        learning updates keep their own): two rollouts acting under the same seed get the same
+        sequence of noise, random actions at the same steps (common random numbers)."""
+        saved = self.rng, self.generator
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        try:
+            yield
+        finally:
+            self.rng, self.generator = saved
+
     @torch.no_grad()
     def act(self, obs: TensorLike, goal: TensorLike, explore: bool) -> np.ndarray:
         """Actions for (B, obs_dim)/(B, goal_dim) inputs, or a single (obs_dim,)/(goal_dim,) pair.

@@ -165,7 +165,8 @@ class Trainer:
             self.higher_buffer = self._buffer(self.higher_steps, goal_dim, config.lower)
         else:
             self.policy = SubgoalPolicy(
-                obs_dim + goal_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers
+                obs_dim + goal_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
+                init_log_std=config.higher_init_log_std,
             )
             self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.higher_lr)
             self.lam = 0.0 if config.algo == "dipper-no-v" else config.lam
@@ -427,12 +428,14 @@ class Trainer:
         }
 
     def implied_logits(self, batch: tuple[np.ndarray, ...]) -> torch.Tensor:
-        """z of eq. 15 per pair, as the current π_U and V_L^k see it (σ(z) = P(segment 1 preferred))."""
+        """z of eq. 15 per pair as the current π_U and V_L^k see it, σ(z) = P(segment 1 preferred),
+        without the reference: with the behaviour policy as reference, a pair the current π_U drew
+        itself would get z = λΔV whatever π_U has learned, so accuracy asks instead whether π_U now
+        finds the preferred segment's subgoals likelier."""
         with torch.no_grad():
             f = self.dpo_forward(batch)
-            ref = (None, None) if f["reference"] is None else (f["reference"][:, 0], f["reference"][:, 1])
             return preference_logit(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
-                                    self.config.alpha, self.signed_lam(), *ref)
+                                    self.config.alpha, self.signed_lam())
 
     def held_out_accuracy(self) -> float:
         """Share of strict held-out labels whose side π_U's implied preference picks (NaN without any)."""
@@ -514,6 +517,15 @@ class Trainer:
             self.twin_seed = int(self.rng.integers(EVAL_SEED_BASE))
         return self.env.reset(seed=self.twin_seed)[0]
 
+    def twin_rollout(self, obs: dict) -> Episode:
+        """A training rollout. With same-start pairing and ``--twin-noise common`` the primitive's
+        exploration noise is seeded by the twin's reset seed, so both rollouts of a twin get the same
+        noise and differ because π_U drew other subgoals: the label then speaks of the subgoals."""
+        if self.config.pairing != "same-start" or self.config.twin_noise != "common":
+            return self.run_episode(self.env, obs, explore=True)
+        with self.lower.acting_noise(self.twin_seed):
+            return self.run_episode(self.env, obs, explore=True)
+
     def collect_pairs(self, segments: list[Segment]) -> None:
         """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first
         (left and right drawn at random); random pairing: a feedback round every feedback_every episodes."""
@@ -531,7 +543,7 @@ class Trainer:
 
     def train_episode(self) -> Episode:
         obs = self.reset_env()
-        episode = self.run_episode(self.env, obs, explore=True)
+        episode = self.twin_rollout(obs)
         self.env_steps += len(episode.action)
 
         self.lower_buffer.store_episode(episode.context, episode.state, episode.achieved,
