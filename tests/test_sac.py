@@ -320,3 +320,22 @@ def test_acting_noise_repeats_under_one_seed_and_leaves_learning_generators_alon
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
     assert torch.equal(sac.generator.get_state(), before[0]) and sac.rng.bit_generator.state == before[1]
+
+
+def test_her_window_keeps_future_goals_within_the_window():
+    horizon, window = 30, 5
+    buffer = HERBuffer(n_episodes=2, horizon=horizon, state_dim=1, context_dim=0, goal_dim=1, action_dim=1,
+                       replay_k=10**6, future_window=window)
+    steps = np.arange(horizon + 1, dtype=np.float32)[:, None]  # achieved goal = the step index
+    buffer.store_episode(np.zeros(0, np.float32), steps, steps, np.full((horizon, 1), -1.0, np.float32),
+                         np.zeros((horizon, 1), np.float32))
+    sample = buffer.sample(4000, np.random.default_rng(0))
+    t, goal = sample.obs[:, 0], sample.goal[:, 0]
+    ahead = goal[goal >= 0] - t[goal >= 0]
+    assert ahead.min() >= 1 and ahead.max() == window  # (t, t + window], the far end reached
+    whole = HERBuffer(n_episodes=2, horizon=horizon, state_dim=1, context_dim=0, goal_dim=1, action_dim=1,
+                      replay_k=10**6)
+    whole.store_episode(np.zeros(0, np.float32), steps, steps, np.full((horizon, 1), -1.0, np.float32),
+                        np.zeros((horizon, 1), np.float32))
+    sample = whole.sample(4000, np.random.default_rng(0))
+    assert (sample.goal[:, 0] - sample.obs[:, 0]).max() > window

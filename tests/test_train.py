@@ -194,3 +194,17 @@ def test_twins_share_the_primitives_exploration_noise(tmp_path, noise, monkeypat
     same = np.allclose(first.achieved, second.achieved, atol=1e-6)
     assert same == (noise == "common")
     trainer.store.close()
+
+
+def test_twin_explore_one_branches_at_one_step(tmp_path):
+    """--twin-explore one: the twin's two rollouts share every subgoal before the branch step j and
+    the state at j; they differ at j (two draws of π_U in one state)."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="same-start", segment_length=0, twin_explore="one"),
+                      Store.for_run(tmp_path))
+    first = trainer.twin_rollout(trainer.reset_env())
+    second = trainer.twin_rollout(trainer.reset_env())
+    j, k = trainer.twin_seed % trainer.higher_steps, trainer.k
+    np.testing.assert_allclose(first.subgoals[:j], second.subgoals[:j], atol=1e-6)
+    np.testing.assert_allclose(first.achieved[: j * k + 1], second.achieved[: j * k + 1], atol=1e-6)
+    assert not np.allclose(first.subgoals[j], second.subgoals[j])
+    trainer.store.close()

@@ -54,6 +54,9 @@ class TrainConfig:
     twin_noise: str = "common"
     """same-start pairing: common (both rollouts of a twin get the same primitive exploration noise,
     so they differ by π_U's subgoals) or independent"""
+    twin_explore: str = "all"
+    """same-start pairing, DIPPER variants: all (every subgoal of both rollouts drawn from π_U) or
+    one (π_U's mean subgoals except at one step where each rollout draws its own)"""
     feedback_every: int = 10
     """random pairing: episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
@@ -126,6 +129,8 @@ class TrainConfig:
             raise ConfigError(f"unknown pairing {self.pairing!r}; use --pairing with one of: {', '.join(PAIRINGS)}")
         if self.twin_noise not in ("common", "independent"):
             raise ConfigError(f"unknown twin noise {self.twin_noise!r}; use --twin-noise common or independent")
+        if self.twin_explore not in ("all", "one"):
+            raise ConfigError(f"unknown twin explore {self.twin_explore!r}; use --twin-explore all or one")
         if self.dpo_reference not in REFERENCES:
             raise ConfigError(f"unknown DPO reference {self.dpo_reference!r}; use --dpo-reference with one of: "
                               f"{', '.join(REFERENCES)}")

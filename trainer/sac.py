@@ -59,6 +59,9 @@ class SACConfig:
     """Raw observations and goals are clipped to +-clip_obs before normalising."""
     replay_k: int = 4
     """HER 'future' ratio: a sampled goal is relabelled with probability 1 - 1 / (1 + replay_k)."""
+    her_window: int = 0
+    """HER 'future' goals come from at most this many steps ahead (0: up to the episode's end);
+    the subgoal period k focuses the primitive on goals it is given k steps to reach"""
     buffer_episodes: int = 44_444
     """Replay capacity in episodes (A.2.1's 1e7 transitions at 225 steps per episode)."""
     distance_threshold: float = 0.05
@@ -165,8 +168,10 @@ class HERBuffer:
         action_dim: int,
         replay_k: int = 4,
         distance_threshold: float = 0.05,
+        future_window: int = 0,
     ):
         self.n_episodes, self.horizon = n_episodes, horizon
+        self.future_window = future_window  # 0: 'future' goals up to the episode's end
         self.future_p = 1.0 - 1.0 / (1.0 + replay_k)
         self.distance_threshold = distance_threshold
         self.context = np.zeros((n_episodes, context_dim), np.float32)
@@ -201,8 +206,10 @@ class HERBuffer:
         T = self.horizon
         ep = rng.integers(0, len(self), batch_size)
         t = rng.integers(0, T, batch_size)
-        # 'future' strategy: t' uniform in (t, T]; achieved has T + 1 entries so t' = T is valid.
-        future_t = t + 1 + (rng.random(batch_size) * (T - t)).astype(np.int64)
+        # 'future' strategy: t' uniform in (t, T] (or (t, t + window]); achieved has T + 1 entries,
+        # so t' = T is valid.
+        span = T - t if not self.future_window else np.minimum(T - t, self.future_window)
+        future_t = t + 1 + (rng.random(batch_size) * span).astype(np.int64)
         relabel = rng.random(batch_size) < self.future_p
         goal = np.where(relabel[:, None], self.achieved[ep, future_t], self.goal[ep, t])
         # Reward is recomputed for the (possibly new) goal from the achieved goal after the action.

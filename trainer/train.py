@@ -162,7 +162,8 @@ class Trainer:
         self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
         if config.algo == "hier":
             self.higher_sac = GoalSAC(obs_dim, goal_dim, goal_dim, config.lower, seed=config.seed + 1)
-            self.higher_buffer = self._buffer(self.higher_steps, goal_dim, config.lower)
+            # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
+            self.higher_buffer = self._buffer(self.higher_steps, goal_dim, dataclasses.replace(config.lower, her_window=0))
         else:
             self.policy = SubgoalPolicy(
                 obs_dim + goal_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
@@ -213,6 +214,7 @@ class Trainer:
             action_dim=action_dim,
             replay_k=sac.replay_k,
             distance_threshold=sac.distance_threshold,
+            future_window=sac.her_window,
         )
 
     # -- acting -----------------------------------------------------------------------------------
@@ -252,8 +254,12 @@ class Trainer:
         subgoal = subgoal.numpy()
         return subgoal, np.zeros_like(subgoal), logp
 
-    def run_episode(self, env, obs: dict, explore: bool) -> Episode:
-        """One hierarchical rollout: a subgoal every k steps, k primitive actions toward it."""
+    def run_episode(self, env, obs: dict, explore: bool, explore_subgoals: set[int] | None = None) -> Episode:
+        """One hierarchical rollout: a subgoal every k steps, k primitive actions toward it.
+
+        ``explore`` draws the primitive's actions and the subgoals with exploration noise;
+        ``explore_subgoals`` (higher-level step indices) restricts the subgoals drawn from π_U to
+        those steps, the others being π_U's mean."""
         unwrapped = env.unwrapped
         goal = obs["desired_goal"].copy()
         context = obs["observation"][self.state_dim :].copy()
@@ -261,8 +267,9 @@ class Trainer:
         replay.append(unwrapped.get_replay_state())
         subgoals, higher_actions, logps = [], [], []
         info = {"is_success": False}
-        for _ in range(self.higher_steps):
-            subgoal, higher_action, logp = self.propose_subgoal(obs, explore)
+        for step in range(self.higher_steps):
+            explore_here = explore and (explore_subgoals is None or step in explore_subgoals)
+            subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
             logps.append(logp)
@@ -520,11 +527,18 @@ class Trainer:
     def twin_rollout(self, obs: dict) -> Episode:
         """A training rollout. With same-start pairing and ``--twin-noise common`` the primitive's
         exploration noise is seeded by the twin's reset seed, so both rollouts of a twin get the same
-        noise and differ because π_U drew other subgoals: the label then speaks of the subgoals."""
+        noise and differ because π_U drew other subgoals: the label then speaks of the subgoals.
+        With ``--twin-explore one`` (DIPPER variants) both rollouts follow π_U's mean except at one
+        higher-level step j (the same in both, from the twin's seed), where each draws its own
+        subgoal: up to j they are the same rollout, so the pair compares two subgoals proposed in
+        one state s_j, where eq. 15's log Z(s_j) cancels exactly."""
+        branch = None
+        if self.config.pairing == "same-start" and self.config.twin_explore == "one" and self.config.algo != "hier":
+            branch = {self.twin_seed % self.higher_steps}
         if self.config.pairing != "same-start" or self.config.twin_noise != "common":
-            return self.run_episode(self.env, obs, explore=True)
+            return self.run_episode(self.env, obs, explore=True, explore_subgoals=branch)
         with self.lower.acting_noise(self.twin_seed):
-            return self.run_episode(self.env, obs, explore=True)
+            return self.run_episode(self.env, obs, explore=True, explore_subgoals=branch)
 
     def collect_pairs(self, segments: list[Segment]) -> None:
         """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first
