@@ -336,3 +336,24 @@ def test_replay_state_round_trip(env):
     other = FourRoomMazeEnv()
     other.set_replay_state(maze, goal, state)
     np.testing.assert_allclose(grip(other), position, atol=1e-12)
+
+
+def test_waypoint_walks_a_shortest_path_toward_the_goal():
+    """The oracle's subgoal: 3 BFS steps nearer the goal, on a free cell; the goal when nearer."""
+    import gymnasium as gym
+
+    import trainer.envs  # noqa: F401
+
+    env = gym.make("dipper/FourRoomMaze-v0")
+    env.reset(seed=5)
+    maze = env.unwrapped
+    steps = maze.goal_steps()
+    for cell in map(tuple, np.argwhere(steps > 3)[:10]):
+        point = np.array([*maze.cell_center(cell), 0.425])
+        waypoint = maze.waypoint(point, 3)
+        target = tuple(maze.point_cell(waypoint))
+        assert steps[target] == steps[cell] - 3
+        assert abs(target[0] - cell[0]) + abs(target[1] - cell[1]) <= 3
+    near = tuple(np.argwhere(steps == 2)[0])
+    np.testing.assert_allclose(maze.waypoint(np.array([*maze.cell_center(near), 0.425]), 3), maze.goal)
+    env.close()

@@ -10,7 +10,7 @@ from trainer.sac import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
-ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "hier")
+ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "hier", "oracle")
 DPO_ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v")
 PAIRINGS = ("same-start", "random")
 REFERENCES = ("behaviour", "none")
@@ -29,7 +29,8 @@ class TrainConfig:
     algo: str = "dipper-feasible"
     """higher-level learner: dipper (eq. 15 as written, +λΔV), dipper-feasible (the sign eq. 9's
     π_ref ∝ exp(m V_L) implies, −λΔV), dipper-reparam (eq. 15 + a reparameterised V_L^k term),
-    dipper-no-v (λ = 0) or hier (SAC on the environment reward)"""
+    dipper-no-v (λ = 0), hier (SAC on the environment reward) or oracle (maze only: a higher level
+    that proposes a point 3 cells ahead on a shortest path, to measure the primitive alone)"""
     teacher: str = "scripted"
     """who labels pairs: scripted (in-process, B-Pref models) or none (labels come from the store)"""
     steps: int = 50_000
@@ -150,6 +151,8 @@ class TrainConfig:
                      "log_every", "checkpoint_every", "eval_episodes", "higher_hidden", "higher_layers"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
+        if self.algo == "oracle" and self.env != "maze":
+            raise ConfigError(f"--algo oracle needs the maze's shortest paths; use --env maze (got {self.env!r})")
         task = TASKS[self.env]
         if self.segment_steps() > task.horizon // task.subgoal_period:
             raise ConfigError(

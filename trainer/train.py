@@ -42,6 +42,8 @@ DPO_COLUMNS = ("dpo_loss", "feasibility_loss", "kl_loss", "dpo_grad_norm", "feas
                "log_std", "policy_value", "strict_share")
 """Per-DPO-step figures (``Trainer.dpo_step``): each term and its gradient norm, π_U's mean log σ,
 V_L^k(s, mean subgoal of π_U) and the share of strict labels; the last step's go into metrics.csv."""
+ORACLE_CELLS = 3
+"""``--algo oracle``: its subgoal is the cell this many BFS steps ahead on a shortest path to the goal."""
 LABEL_POLL_SECONDS = 0.5
 """Between episodes too, the trainer reads new labels at most this often (``Trainer.poll_labels``)."""
 
@@ -239,9 +241,14 @@ class Trainer:
         base = achieved if self.config.subgoal_anchor == "state" else self.subgoal_low + half
         return np.clip(base + action * half, self.subgoal_low, self.subgoal_high).astype(np.float32)
 
-    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool) -> tuple[np.ndarray, np.ndarray, float]:
-        """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER)."""
+    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool, env=None) -> tuple[np.ndarray, np.ndarray, float]:
+        """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER).
+
+        ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path."""
         goal = obs["desired_goal"]
+        if self.config.algo == "oracle":
+            waypoint = (env or self.env).unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
+            return np.clip(waypoint, self.subgoal_low, self.subgoal_high), np.zeros_like(waypoint), 0.0
         if self.config.algo == "hier":
             action = self.higher_sac.act(obs["observation"], goal, explore=explore).astype(np.float32)
             return self.hier_subgoal(action, obs["achieved_goal"]), action, 0.0
@@ -269,7 +276,7 @@ class Trainer:
         info = {"is_success": False}
         for step in range(self.higher_steps):
             explore_here = explore and (explore_subgoals is None or step in explore_subgoals)
-            subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here)
+            subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here, env=env)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
             logps.append(logp)
@@ -506,7 +513,7 @@ class Trainer:
             for _ in range(self.config.higher_updates):
                 losses = self.higher_sac.update(self.higher_buffer.sample(self.config.lower.batch_size, self.rng))
             return {f"higher_{name}": value for name, value in losses.items()}
-        if len(self.preferences) == 0:
+        if len(self.preferences) == 0 or self.config.algo == "oracle":
             return {}
         steps = self.config.higher_updates
         if self.config.dpo_steps_per_label > 0:
@@ -685,7 +692,7 @@ class Trainer:
             **{name: self.last_dpo.get(name, float("nan")) for name in DPO_COLUMNS},
             "train_pairs": len(self.preferences),
             "held_out_pairs": len(self.held_out),
-            "held_out_accuracy": float("nan") if self.config.algo == "hier" else self.held_out_accuracy(),
+            "held_out_accuracy": float("nan") if self.config.algo in ("hier", "oracle") else self.held_out_accuracy(),
         }
 
 

@@ -426,6 +426,21 @@ class FourRoomMazeEnv(gymnasium.Env):
         xy = np.asarray(points, dtype=np.float64)[..., :2]
         return np.floor((xy - self.grid_origin) / self.cell_size).astype(np.int64)
 
+    def waypoint(self, point: np.ndarray, cells: int) -> np.ndarray:
+        """The centre of the cell ``cells`` BFS steps nearer the goal than ``point``'s along a shortest
+        path (the goal itself when it is nearer than that), at the gripper's height: the subgoal an
+        oracle higher level proposes (``--algo oracle``), to measure the primitive alone."""
+        steps = self._field().steps
+        cell = tuple(int(v) for v in np.clip(self.point_cell(point), 0, [MAZE_HEIGHT - 1, MAZE_WIDTH - 1]))
+        if steps[cell] < 0 or steps[cell] <= cells:
+            return np.asarray(self.goal, np.float64).copy()
+        for _ in range(cells):
+            r, c = cell
+            cell = min(((r + dr, c + dc) for dr, dc in _NEIGHBOURS
+                        if 0 <= r + dr < MAZE_HEIGHT and 0 <= c + dc < MAZE_WIDTH and steps[r + dr, c + dc] >= 0),
+                       key=lambda rc: steps[rc])
+        return np.array([*self.cell_center(cell), GRIPPER_Z])
+
     def goal_steps(self) -> np.ndarray:
         """BFS steps from each cell to the goal's cell, ``(H, W)`` int64; -1 at walls/unreached."""
         return self._field().steps.copy()
