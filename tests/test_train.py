@@ -208,3 +208,22 @@ def test_twin_explore_one_branches_at_one_step(tmp_path):
     np.testing.assert_allclose(first.achieved[: j * k + 1], second.achieved[: j * k + 1], atol=1e-6)
     assert not np.allclose(first.subgoals[j], second.subgoals[j])
     trainer.store.close()
+
+
+def test_oracle_proposes_shortest_path_waypoints_and_learns_nothing_above(tmp_path):
+    from trainer.train import ORACLE_CELLS
+
+    trainer = Trainer(tiny("oracle", tmp_path), Store.for_run(tmp_path))
+    before = [p.detach().clone() for p in trainer.policy.parameters()]
+    obs = trainer.env.reset(seed=3)[0]
+    episode = trainer.run_episode(trainer.env, obs, explore=True)
+    for subgoal, achieved in zip(episode.subgoals, episode.achieved[:: trainer.k]):
+        expected = trainer.env.unwrapped.waypoint(achieved, ORACLE_CELLS)
+        np.testing.assert_allclose(subgoal, np.clip(expected, trainer.subgoal_low, trainer.subgoal_high), atol=1e-6)
+    trainer.train_episode()
+    trainer.train_episode()
+    assert trainer.store.counts()["labels"] > 0 and trainer.dpo_updates == 0
+    assert all(torch.equal(a, b) for a, b in zip(before, trainer.policy.parameters()))
+    with pytest.raises(Exception, match="--env maze"):
+        TrainConfig(algo="oracle", env="push").validate()
+    trainer.store.close()
