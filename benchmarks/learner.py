@@ -38,6 +38,11 @@ VARIANTS: dict[str, list[str]] = {
     "dipper-reparam": ["--algo", "dipper-reparam"],
     "dipper-no-v": ["--algo", "dipper-no-v"],
     "hier": ["--algo", "hier"],
+    # controls: π_U as initialised (proposes the goal, with the same exploration) and never trained,
+    # and the maze's shortest-path waypoints (the primitive's ceiling at the budget)
+    "goal-only": ["--algo", "dipper-no-v", "--higher-updates", "0"],
+    "oracle": ["--algo", "oracle"],
+    "dipper-one": ["--twin-explore", "one"],
     "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
                "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
 }
