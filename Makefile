@@ -6,8 +6,8 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STEPS ?= 20000
-RUN_DIR ?= runs/maze__dipper-reparam__0
-SERVE_DIR ?= runs/web__maze__dipper-reparam__0
+RUN_DIR ?= runs/maze__dipper-feasible__0
+SERVE_DIR ?= runs/web__maze__dipper-feasible__0
 
 .PHONY: run train test bench clean-venv
 
@@ -24,7 +24,7 @@ run: $(BIN)/dipper
 
 # headless: DIPPER with the in-process scripted teacher, then an evaluation on held-out mazes
 train: $(BIN)/dipper
-	$(BIN)/dipper train --env maze --algo dipper-reparam --teacher scripted --steps $(STEPS) --seed 0 --run-dir $(RUN_DIR)
+	$(BIN)/dipper train --env maze --teacher scripted --steps $(STEPS) --seed 0 --run-dir $(RUN_DIR)
 	$(BIN)/dipper eval --run-dir $(RUN_DIR) --episodes 20 --seed 0
 
 test: $(BIN)/dipper
