@@ -27,7 +27,7 @@ from maze import score_run, watch
 
 ROOT = Path(__file__).resolve().parent.parent
 ENVS = ("push", "pick_and_place")
-ALGOS = ("dipper-reparam", "dipper", "dipper-no-v", "hier")
+ALGOS = ("dipper-feasible", "dipper-reparam", "dipper", "dipper-no-v", "hier")
 
 
 def train_command(args: argparse.Namespace, env: str, algo: str, run_dir: Path) -> list[str]:
@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--label-budget", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
-    parser.add_argument("--algos", nargs="+", default=["dipper-reparam", "hier"], choices=ALGOS)
+    parser.add_argument("--algos", nargs="+", default=["dipper-feasible", "hier"], choices=ALGOS)
     parser.add_argument("--jobs", type=int, default=4, help="runs trained at once (the machine has 2 cores)")
     parser.add_argument("--torch-threads", type=int, default=1)
     parser.add_argument("--eval-every", type=int, default=200, help="episodes between the curve's eval points")

@@ -24,7 +24,7 @@ import psutil
 from _common import write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
-ALGOS = ("dipper", "dipper-reparam", "dipper-no-v", "hier")
+ALGOS = ("dipper-feasible", "dipper", "dipper-reparam", "dipper-no-v", "hier")
 
 
 def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[str]:
