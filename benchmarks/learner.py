@@ -152,8 +152,8 @@ def plot(results: list[dict], path: Path, env: str) -> None:
             curves.append((np.array([row["env_steps"] for row in rows]), np.array([row["eval_success_rate"] for row in rows]),
                            np.array([row["env_steps"] for row in r["curve"]]),
                            np.array([row.get("held_out_accuracy", np.nan) for row in r["curve"]])))
-        end = min(c[0][-1] for c in curves if len(c[0]))
-        grid = np.linspace(0, end, 50)
+        start, end = max(c[0][0] for c in curves), min(c[0][-1] for c in curves)  # where every seed has a point
+        grid = np.linspace(start, end, 50)
         success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
         line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
         success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
