@@ -16,7 +16,7 @@ def test_log_prob_matches_transformed_normal():
     subgoals = policy.sample(inputs)
     assert torch.all(subgoals >= torch.tensor(low, dtype=torch.float32))
     assert torch.all(subgoals <= torch.tensor(high, dtype=torch.float32))
-    mean, log_std = policy._gaussian(inputs, None)
+    mean, log_std = policy.gaussian(inputs, None)
     half = torch.tensor((high - low) / 2, dtype=torch.float32)
     reference = TransformedDistribution(
         Normal(mean, log_std.exp()),
@@ -31,7 +31,7 @@ def test_sample_is_differentiable_and_deterministic_mode_is_the_mean():
     inputs = torch.randn(3, 4)
     policy.sample(inputs).sum().backward()
     assert all(p.grad is not None for p in policy.parameters())
-    mean, _ = policy._gaussian(inputs, None)
+    mean, _ = policy.gaussian(inputs, None)
     torch.testing.assert_close(policy.sample(inputs, deterministic=True), (torch.tanh(mean) + 1) / 2)
 
 
@@ -42,3 +42,11 @@ def test_anchored_policy_starts_at_its_anchor():
     torch.nn.init.zeros_(policy.net[-1].bias)
     anchor = torch.tensor([[0.2, 0.9], [0.5, 0.1]])
     torch.testing.assert_close(policy.sample(torch.randn(2, 4), anchor, deterministic=True), anchor)
+
+
+def test_init_log_std_sets_the_first_spread():
+    policy = SubgoalPolicy(4, np.zeros(2), np.ones(2), hidden=8, layers=1, init_log_std=-1.5)
+    _, log_std = policy.gaussian(torch.randn(16, 4))
+    torch.testing.assert_close(log_std, torch.full_like(log_std, -1.5), atol=0.05, rtol=0)
+    samples = policy.sample(torch.zeros(4000, 4), torch.full((4000, 2), 0.5))
+    assert 0.05 < float(samples.std()) < 0.15  # e^-1.5 = 0.22 in u, halved by the box scaling at its centre
