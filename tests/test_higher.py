@@ -49,4 +49,4 @@ def test_init_log_std_sets_the_first_spread():
     _, log_std = policy.gaussian(torch.randn(16, 4))
     torch.testing.assert_close(log_std, torch.full_like(log_std, -1.5), atol=0.05, rtol=0)
     samples = policy.sample(torch.zeros(4000, 4), torch.full((4000, 2), 0.5))
-    assert 0.05 < float(samples.std()) < 0.15  # e^-1.5 = 0.22 in u, halved by the box scaling at its centre
+    assert 0.05 < float(samples.detach().std()) < 0.15  # e^-1.5 = 0.22 in u, halved by the box scaling at its centre
