@@ -27,7 +27,7 @@ import trimesh
 import viser
 import viser.transforms as vtf
 
-from app.legend import GOAL_RGBA, SUBGOAL_RGBA
+from trainer.legend import GOAL_RGBA, SUBGOAL_RGBA
 from app.viewer import RolloutPublisher
 from app.viewer.scene import ModelScene
 from app.viewer.view import PAIR_RGB, ResearchView, Track, distance_rgb, rgb

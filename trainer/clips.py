@@ -19,7 +19,7 @@ lasts between ``min_seconds`` and ``max_seconds`` (1 to 3 s by default). On each
 | past_subgoal (``history=True``) | faded cyan, smaller | g_0 .. g_{t-1} of this segment |
 | trail (``history=True``) | amber line | where the gripper (the achieved goal) has been |
 
-The goal and subgoal colours come from ``app.legend`` (which ``GET /api/legend`` serves to the
+The goal and subgoal colours come from ``trainer.legend`` (which ``GET /api/legend`` serves to the
 labelling page), so clip and legend agree; ``legend(history)`` lists what a renderer draws. The
 scene's own sites (the maze env's red ``target0``) are hidden, so the goal marker is drawn once.
 
@@ -58,13 +58,13 @@ import imageio
 import mujoco
 import numpy as np
 
-import app.legend as _legend  # imports nothing: the one source of the marker colours
+import trainer.legend as _legend  # imports nothing: the one source of the marker colours
 from db.schemas import Segment
 
 GOAL_RGBA = _legend.GOAL_RGBA
-"""The desired goal: red (``app.legend``, shared with the labelling page's legend)."""
+"""The desired goal: red (``trainer.legend``, shared with the labelling page's legend)."""
 SUBGOAL_RGBA = _legend.SUBGOAL_RGBA
-"""The current subgoal g_t: cyan (``app.legend``)."""
+"""The current subgoal g_t: cyan (``trainer.legend``)."""
 PAST_SUBGOAL_RGBA = (*SUBGOAL_RGBA[:3], 0.35)
 """Subgoals earlier in the segment (``history=True`` only): the subgoal colour, faded."""
 TRAIL_RGBA = (1.00, 0.65, 0.00, 1.0)
@@ -87,7 +87,7 @@ HISTORY_LEGEND: tuple[dict[str, object], ...] = (
     {"name": "trail", "description": "where the gripper has been in this clip",
      "css_color": _legend.css_color(TRAIL_RGBA), "rgba": list(TRAIL_RGBA)},
 )
-"""Legend entries (in ``app.legend.legend()``'s shape) of the two markers ``history=True`` adds."""
+"""Legend entries (in ``trainer.legend.legend()``'s shape) of the two markers ``history=True`` adds."""
 
 
 def legend(history: bool = False) -> list[dict[str, object]]:
@@ -146,7 +146,7 @@ class ClipRenderer:
             min_seconds, max_seconds: every clip lasts this long or between.
             crf: libx264 quality (lower is better and larger; 23 is x264's default).
             history: also draw the earlier subgoals (faded) and the gripper's trail; their colours
-                are ``HISTORY_LEGEND``, not (yet) in ``app.legend``, so the page does not list them.
+                are ``HISTORY_LEGEND``, not (yet) in ``trainer.legend``, so the page does not list them.
             see_through: what to do with the env's ``_see_through`` geoms (the maze: the arm above
                 the gripper, which would hide maze cells): ``"hide"`` them (the default: Mesa
                 spends about 70% of a frame on the translucent arm), draw them ``"translucent"``

@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 import viser
 
-from app.legend import GOAL_RGBA, SUBGOAL_RGBA
+from trainer.legend import GOAL_RGBA, SUBGOAL_RGBA
 from app.viewer.rollouts import LiveRollout
 from app.viewer.scene import ModelScene, geom_rgba
 from db import Segment

@@ -2,7 +2,7 @@
 
 import re
 
-from app.legend import GOAL_RGBA, MARKERS, SUBGOAL_RGBA, css_color
+from trainer.legend import GOAL_RGBA, MARKERS, SUBGOAL_RGBA, css_color
 
 
 def test_index_and_static_files_are_served(client):
