@@ -89,6 +89,8 @@ def test_rerun_resumes_from_the_checkpoint(trained_run):
     [
         (["--env", "moon"], "unknown env 'moon'"),
         (["--algo", "ppo"], "unknown algo 'ppo'"),
+        (["--pairing", "pairs"], "unknown pairing 'pairs'; use --pairing with one of: same-start, random"),
+        (["--holdout-share", "1"], "--holdout-share must be in [0, 1)"),
         (["--steps", "-5"], "--steps must be >= 0"),
         (["--seed", "3", "--alpha", "0.7"], "made by another config"),
     ],

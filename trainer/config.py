@@ -11,11 +11,17 @@ from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
 ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "hier", "oracle")
-DPO_ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v")
-PAIRINGS = ("same-start", "random")
-REFERENCES = ("behaviour", "none")
 ANCHORS = ("goal", "state", "none")
 TEACHERS = ("scripted", "none")
+CHOICES = {  # the flags that take one of a few words
+    "algo": ALGOS,
+    "subgoal_anchor": ANCHORS,
+    "teacher": TEACHERS,
+    "pairing": ("same-start", "random"),
+    "twin_noise": ("common", "independent"),
+    "twin_explore": ("all", "one"),
+    "dpo_reference": ("behaviour", "none"),
+}
 
 
 class ConfigError(ValueError):
@@ -120,21 +126,10 @@ class TrainConfig:
         """Raise ``ConfigError`` with a fix for the first bad value."""
         if self.env not in TASKS:
             raise ConfigError(f"unknown env {self.env!r}; use --env with one of: {', '.join(TASKS)}")
-        if self.algo not in ALGOS:
-            raise ConfigError(f"unknown algo {self.algo!r}; use --algo with one of: {', '.join(ALGOS)}")
-        if self.subgoal_anchor not in ANCHORS:
-            raise ConfigError(
-                f"unknown subgoal anchor {self.subgoal_anchor!r}; use --subgoal-anchor with one of: {', '.join(ANCHORS)}"
-            )
-        if self.pairing not in PAIRINGS:
-            raise ConfigError(f"unknown pairing {self.pairing!r}; use --pairing with one of: {', '.join(PAIRINGS)}")
-        if self.twin_noise not in ("common", "independent"):
-            raise ConfigError(f"unknown twin noise {self.twin_noise!r}; use --twin-noise common or independent")
-        if self.twin_explore not in ("all", "one"):
-            raise ConfigError(f"unknown twin explore {self.twin_explore!r}; use --twin-explore all or one")
-        if self.dpo_reference not in REFERENCES:
-            raise ConfigError(f"unknown DPO reference {self.dpo_reference!r}; use --dpo-reference with one of: "
-                              f"{', '.join(REFERENCES)}")
+        for name, allowed in CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"unknown {name.replace('_', ' ')} {getattr(self, name)!r}; use "
+                                  f"--{name.replace('_', '-')} with one of: {', '.join(allowed)}")
         for name in ("minutes", "dpo_steps_per_label", "dpo_kl", "higher_updates", "n_batches"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
@@ -142,8 +137,6 @@ class TrainConfig:
             raise ConfigError(f"--holdout-share must be in [0, 1); got {self.holdout_share}")
         if not 0 < self.dpo_anchor_tau <= 1:
             raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
-        if self.teacher not in TEACHERS:
-            raise ConfigError(f"unknown teacher {self.teacher!r}; use --teacher with one of: {', '.join(TEACHERS)}")
         for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
