@@ -10,6 +10,7 @@ and a Markdown table to paste into the README.
 
     python benchmarks/learner.py --env maze --minutes 10 --seeds 0 1 2 -- --lower.hidden 256 ...
     python benchmarks/learner.py --env maze --minutes 1 --seeds 0 --variants dipper   # a smoke run
+    python benchmarks/learner.py --variants goal-only goal-only@--n-batches=60      # a variant plus flags
 
 A variant is a name and the `dipper train` flags that make it (``VARIANTS``); ``before`` is the
 trainer's configuration before issue 9 (dipper-reparam, random pairs from different resets, no DPO
@@ -48,6 +49,22 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
+def variant_flags(variant: str) -> list[str]:
+    """The `dipper train` flags of ``variant``: a name of ``VARIANTS``, optionally followed by
+    ``@`` and more flags joined by commas (``goal-only@--n-batches=60,--lower.her-window=45``)."""
+    base, _, more = variant.partition("@")
+    if base not in VARIANTS:
+        raise SystemExit(f"unknown variant {base!r}; use one of {', '.join(VARIANTS)}, optionally "
+                         "followed by @ and flags joined by commas (goal-only@--n-batches=60)")
+    return [*VARIANTS[base], *(flag for flag in more.split(",") if flag)]
+
+
+def cell_name(env: str, variant: str, seed: int) -> str:
+    """Run-folder name of a cell; the flags of an ad-hoc variant become safe characters."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in variant.replace("@", "+").replace("--", ""))
+    return f"{env}__{safe}__{seed}"
+
+
 def bootstrap_interval(values: list[float], rng: np.random.Generator, resamples: int = 10_000) -> tuple[float, float]:
     """95 % percentile bootstrap interval of the mean of ``values`` (resampling the seeds)."""
     values = np.asarray(values, float)
@@ -58,7 +75,8 @@ def bootstrap_interval(values: list[float], rng: np.random.Generator, resamples:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="maze")
-    parser.add_argument("--variants", nargs="+", default=["dipper", "hier", "dipper-no-v", "before"], choices=VARIANTS)
+    parser.add_argument("--variants", nargs="+", default=["dipper", "hier", "dipper-no-v", "before"],
+                        help=f"names of {', '.join(VARIANTS)}, each optionally with @ and flags joined by commas")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--minutes", type=float, default=45.0, help="wall-clock budget of each cell")
     parser.add_argument("--steps", type=int, default=10_000_000, help="env-step cap of each cell")
@@ -73,19 +91,21 @@ def main() -> None:
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
+    for variant in args.variants:
+        variant_flags(variant)  # an unknown name stops here, before any cell runs
     cells = [(variant, seed) for seed in args.seeds for variant in args.variants]
     pending, running, results = list(cells), {}, []
     while pending or running:
         while pending and len(running) < args.jobs:
             variant, seed = pending.pop(0)
-            name = f"{args.env}__{variant}__{seed}"
+            name = cell_name(args.env, variant, seed)
             run_dir = args.out / name
             shutil.rmtree(run_dir, ignore_errors=True)
             command = [sys.executable, "-m", "app.cli", "train", "--env", args.env, "--seed", str(seed),
                        "--run-dir", str(run_dir), "--teacher", "scripted", "--steps", str(args.steps),
                        "--minutes", str(args.minutes), "--label-budget", str(args.label_budget),
                        "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
-                       "--torch-threads", "1", *VARIANTS[variant], *args.extra]
+                       "--torch-threads", "1", *variant_flags(variant), *args.extra]
             log = (args.out / f"{name}.log").open("w")
             process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=log)
             running[name] = {"variant": variant, "seed": seed, "process": process, "started": time.perf_counter(),
@@ -157,7 +177,7 @@ def plot(results: list[dict], path: Path, env: str) -> None:
         success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
         line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
         success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
-        for steps, _, acc_steps, accuracy in ([c for c in curves] if variant != "hier" else []):
+        for steps, _, acc_steps, accuracy in ([c for c in curves] if not variant.startswith("hier") else []):
             ok = ~np.isnan(accuracy)
             accuracy_ax.plot(acc_steps[ok], accuracy[ok], color=line.get_color(), alpha=0.6)
     success_ax.set(xlabel="env steps", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),
