@@ -25,6 +25,7 @@ import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +96,7 @@ def main() -> None:
         variant_flags(variant)  # an unknown name stops here, before any cell runs
     cells = [(variant, seed) for seed in args.seeds for variant in args.variants]
     pending, running, results = list(cells), {}, []
+    scoring = ThreadPoolExecutor(max_workers=args.jobs)  # a slot stays taken while its cell is scored
     while pending or running:
         while pending and len(running) < args.jobs:
             variant, seed = pending.pop(0)
@@ -109,27 +111,32 @@ def main() -> None:
             log = (args.out / f"{name}.log").open("w")
             process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=log)
             running[name] = {"variant": variant, "seed": seed, "process": process, "started": time.perf_counter(),
-                             "peak": 0.0, "run_dir": run_dir}
+                             "peak": 0.0, "run_dir": run_dir, "score": None}
             print(f"started {name}", flush=True)
         time.sleep(1.0)
         for name, cell in list(running.items()):
             process = cell["process"]
+            if cell["score"] is not None:  # trained; being scored
+                if cell["score"].done():
+                    del running[name]
+                    if (score := cell["score"].result()) is not None:
+                        results.append({"env": args.env, "variant": cell["variant"], "seed": cell["seed"], **score})
+                        print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
+                continue
             if process.poll() is None:
                 try:
                     cell["peak"] = max(cell["peak"], psutil.Process(process.pid).memory_info().rss / 2**30)
                 except psutil.NoSuchProcess:
                     pass
                 continue
-            del running[name]
             wall = time.perf_counter() - cell["started"]
             if process.returncode != 0:
+                del running[name]
                 print(f"{name}: training failed (exit {process.returncode}), see {args.out / (name + '.log')}",
                       file=sys.stderr)
                 continue
-            score = score_run(cell["run_dir"], args.final_eval_episodes, args.eval_seed, wall, cell["peak"])
-            if score is not None:
-                results.append({"env": args.env, "variant": cell["variant"], "seed": cell["seed"], **score})
-                print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
+            cell["score"] = scoring.submit(score_run, cell["run_dir"], args.final_eval_episodes, args.eval_seed,
+                                           wall, cell["peak"])
 
     write_csv(args.out / f"{args.env}.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])
     summary = summarise(results, args)

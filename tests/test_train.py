@@ -227,3 +227,52 @@ def test_oracle_proposes_shortest_path_waypoints_and_learns_nothing_above(tmp_pa
     with pytest.raises(Exception, match="--env maze"):
         TrainConfig(algo="oracle", env="push").validate()
     trainer.store.close()
+
+
+def test_branch_pairs_compare_two_subgoals_tried_from_one_state(tmp_path):
+    """--pairing branch: at 3 steps of each episode a second subgoal is chased for k steps from the
+    saved state; each pair is that branch and the episode's own step there (one-step segments from
+    one state). The branch steps count as env steps; only the episode itself enters the replay."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, branches_per_episode=3),
+                      Store.for_run(tmp_path))
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.store.counts() == {"segments": 12, "pairs": 6, "labels": 6}
+    assert trainer.env_steps == 2 * (trainer.task.episode_steps + 3 * trainer.k)
+    assert len(trainer.lower_buffer) == 2
+    for pair_id in range(1, 7):
+        first, second = (trainer.store.segment(i) for i in trainer.store.pair(pair_id))
+        assert first.num_steps == second.num_steps == 1
+        assert (first.episode, first.start_step) == (second.episode, second.start_step)
+        np.testing.assert_array_equal(first.context, second.context)
+        np.testing.assert_allclose(first.replay_states[0, 0], second.replay_states[0, 0], atol=1e-6)  # one state
+        assert not np.allclose(first.subgoals, second.subgoals)  # two draws of π_U there
+    trainer.store.close()
+
+
+@pytest.mark.parametrize("noise", ["common", "independent"])
+def test_a_branch_starts_from_the_restored_state(tmp_path, noise, monkeypatch):
+    """With π_U made deterministic and common noise, the branch chases the same subgoal with the same
+    noise from the same state as the episode's own step: the same k steps, so the state was put back
+    faithfully. With independent noise the two differ."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, twin_noise=noise),
+                      Store.for_run(tmp_path))
+    propose = trainer.propose_subgoal
+    monkeypatch.setattr(trainer, "propose_subgoal", lambda obs, explore, env=None: propose(obs, False, env))
+    episode = trainer.twin_rollout(trainer.reset_env())
+    assert len(episode.branches) == 3
+    k = trainer.k
+    for branch in episode.branches:
+        own = episode.achieved[branch.step * k : branch.step * k + k + 1]
+        np.testing.assert_allclose(branch.achieved[0], own[0], atol=1e-6)
+        assert np.allclose(branch.achieved, own, atol=1e-4) == (noise == "common")
+    trainer.store.close()
+
+
+def test_branch_pairing_refuses_longer_segments():
+    with pytest.raises(Exception, match="one-step segments"):
+        TrainConfig(pairing="branch", segment_length=5).validate()
+    for bad in (0, 16):
+        with pytest.raises(Exception, match="branches-per-episode"):
+            TrainConfig(pairing="branch", branches_per_episode=bad).validate()
+    assert TrainConfig(pairing="branch").segment_steps() == 1

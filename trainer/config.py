@@ -17,7 +17,7 @@ CHOICES = {  # the flags that take one of a few words
     "algo": ALGOS,
     "subgoal_anchor": ANCHORS,
     "teacher": TEACHERS,
-    "pairing": ("same-start", "random"),
+    "pairing": ("same-start", "random", "branch"),
     "twin_noise": ("common", "independent"),
     "twin_explore": ("all", "one"),
     "dpo_reference": ("behaviour", "none"),
@@ -57,9 +57,15 @@ class TrainConfig:
     pairing: str = "same-start"
     """how pairs are formed: same-start (every reset is rolled out twice, both rollouts train the
     primitive, and their segments are paired, so both clips start from the same maze, start and
-    goal) or random (random pairs of the last feedback_every episodes' segments, from different resets)"""
+    goal), branch (two subgoals tried from one saved state, k steps each: one-step segments, see
+    branches_per_episode) or random (random pairs of the last feedback_every episodes' segments,
+    from different resets)"""
+    branches_per_episode: int = 3
+    """branch pairing: higher-level steps per episode where, from the saved physics state, a second
+    subgoal drawn from π_U is chased for k steps beside the one the episode goes on with; the two
+    one-step segments are a pair (the branch's k steps count as env steps, not as replay)"""
     twin_noise: str = "common"
-    """same-start pairing: common (both rollouts of a twin get the same primitive exploration noise,
+    """same-start and branch pairing: common (both rollouts of a twin get the same primitive exploration noise,
     so they differ by π_U's subgoals) or independent"""
     twin_explore: str = "all"
     """same-start pairing, DIPPER variants: all (every subgoal of both rollouts drawn from π_U) or
@@ -147,6 +153,12 @@ class TrainConfig:
         if self.algo == "oracle" and self.env != "maze":
             raise ConfigError(f"--algo oracle needs the maze's shortest paths; use --env maze (got {self.env!r})")
         task = TASKS[self.env]
+        if self.pairing == "branch" and self.segment_length not in (0, 1):
+            raise ConfigError(f"--pairing branch compares one-step segments; drop --segment-length "
+                              f"{self.segment_length} (or pass 1), or use --pairing same-start")
+        if not 1 <= self.branches_per_episode <= task.horizon // task.subgoal_period:
+            raise ConfigError(f"--branches-per-episode must be in [1, {task.horizon // task.subgoal_period}] "
+                              f"(the higher-level steps of a {self.env} episode); got {self.branches_per_episode}")
         if self.segment_steps() > task.horizon // task.subgoal_period:
             raise ConfigError(
                 f"--segment-length {self.segment_length} exceeds the {task.horizon // task.subgoal_period} "
@@ -160,8 +172,11 @@ class TrainConfig:
             raise ConfigError(str(exc)) from exc
 
     def segment_steps(self) -> int:
-        """Higher-level steps per preference segment (``segment_length``, 0 resolved to an episode)."""
+        """Higher-level steps per preference segment (``segment_length``, 0 resolved to an episode; 1
+        with branch pairing)."""
         task = TASKS[self.env]
+        if self.pairing == "branch":
+            return 1
         return self.segment_length or task.horizon // task.subgoal_period
 
     def to_dict(self) -> dict:

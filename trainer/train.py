@@ -9,6 +9,7 @@ higher level (eq. 15), while the primitive keeps training by SAC whether labels 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import dataclasses
@@ -49,6 +50,18 @@ LABEL_POLL_SECONDS = 0.5
 
 
 @dataclasses.dataclass
+class Branch:
+    """Branch pairing: a second subgoal tried at higher-level step ``step`` from the saved physics
+    state, chased for k steps; the episode then went on from that state with its own subgoal."""
+
+    step: int
+    subgoal: np.ndarray  # (G,)
+    behaviour_logp: float  # log π_U(subgoal | s_step, g*) when it was drawn
+    achieved: np.ndarray  # (k + 1, G)
+    replay_states: np.ndarray  # (k + 1, Q)
+
+
+@dataclasses.dataclass
 class Episode:
     """One rollout of the hierarchy: T low-level steps, T // k higher-level steps."""
 
@@ -62,6 +75,7 @@ class Episode:
     higher_actions: np.ndarray  # (H, G) HIER's SAC actions in [-1, 1] (zeros for DIPPER)
     behaviour_logp: np.ndarray  # (H,) log π_U(g_t | s_t, g*) when g_t was drawn (zeros for HIER)
     success: bool
+    branches: list[Branch] = dataclasses.field(default_factory=list)  # branch pairing: the other subgoals tried
 
     def subgoal_distance(self, k: int) -> float:
         """Fig. 3/4 metric: mean ‖g_t − achieved goal k steps later‖."""
@@ -261,33 +275,72 @@ class Trainer:
         subgoal = subgoal.numpy()
         return subgoal, np.zeros_like(subgoal), logp
 
-    def run_episode(self, env, obs: dict, explore: bool, explore_subgoals: set[int] | None = None) -> Episode:
+    def chase(self, env, obs: dict, subgoal: np.ndarray, explore: bool, raw: bool = False) -> tuple[dict, dict, list]:
+        """k primitive actions toward ``subgoal``: the last observation and info, and per action
+        (state, achieved goal, action, physics state) after it. ``raw`` steps the unwrapped env, so
+        the time limit does not count the steps (a branch)."""
+        step = env.unwrapped.step if raw else env.step
+        info: dict = {"is_success": False}
+        trace = []
+        for _ in range(self.k):
+            action = self.lower.act(obs["observation"], subgoal, explore=explore)
+            obs, _, _, _, info = step(action)
+            trace.append((obs["observation"][: self.state_dim], obs["achieved_goal"], action,
+                          env.unwrapped.get_replay_state()))
+        return obs, info, trace
+
+    def branch(self, env, obs: dict, step: int, noise_seed: int | None) -> Branch:
+        """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``), chase it for
+        k steps from here and put the physics state back."""
+        unwrapped = env.unwrapped
+        saved = unwrapped.get_replay_state()
+        subgoal, _, logp = self.propose_subgoal(obs, True, env=env)
+        with self.noise(noise_seed):
+            _, _, trace = self.chase(env, obs, subgoal, explore=True, raw=True)
+        unwrapped.set_replay_state(obs["observation"][self.state_dim :], obs["desired_goal"], saved)
+        return Branch(step=step, subgoal=subgoal, behaviour_logp=logp,
+                      achieved=np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32),
+                      replay_states=np.asarray([saved, *(t[3] for t in trace)], np.float32))
+
+    def noise(self, seed: int | None):
+        """The primitive's exploration noise drawn from ``seed`` (common random numbers), or as usual."""
+        return contextlib.nullcontext() if seed is None else self.lower.acting_noise(seed)
+
+    def run_episode(self, env, obs: dict, explore: bool, explore_subgoals: set[int] | None = None,
+                    branch_steps: set[int] | None = None) -> Episode:
         """One hierarchical rollout: a subgoal every k steps, k primitive actions toward it.
 
         ``explore`` draws the primitive's actions and the subgoals with exploration noise;
         ``explore_subgoals`` (higher-level step indices) restricts the subgoals drawn from π_U to
-        those steps, the others being π_U's mean."""
+        those steps, the others being π_U's mean. At each of ``branch_steps`` (branch pairing) a
+        second subgoal is first tried from the same state (``Trainer.branch``); with ``--twin-noise
+        common`` both chases of that step get the same primitive noise."""
         unwrapped = env.unwrapped
         goal = obs["desired_goal"].copy()
         context = obs["observation"][self.state_dim :].copy()
         states, achieved, actions, replay = [obs["observation"][: self.state_dim]], [obs["achieved_goal"]], [], []
         replay.append(unwrapped.get_replay_state())
-        subgoals, higher_actions, logps = [], [], []
+        subgoals, higher_actions, logps, branches = [], [], [], []
         info = {"is_success": False}
         for step in range(self.higher_steps):
             explore_here = explore and (explore_subgoals is None or step in explore_subgoals)
+            noise_seed = None
+            if branch_steps and step in branch_steps:
+                common = self.config.twin_noise == "common"
+                noise_seed = int(self.rng.integers(2**31)) if common else None
+                branches.append(self.branch(env, obs, step, noise_seed))
             subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here, env=env)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
             logps.append(logp)
             self.poll_labels()
-            for _ in range(self.k):
-                action = self.lower.act(obs["observation"], subgoal, explore=explore)
-                obs, _, _, _, info = env.step(action)
-                states.append(obs["observation"][: self.state_dim])
-                achieved.append(obs["achieved_goal"])
+            with self.noise(noise_seed):
+                obs, info, trace = self.chase(env, obs, subgoal, explore)
+            for state, reached, action, physics in trace:
+                states.append(state)
+                achieved.append(reached)
                 actions.append(action)
-                replay.append(unwrapped.get_replay_state())
+                replay.append(physics)
         return Episode(
             context=context,
             desired_goal=goal,
@@ -299,6 +352,7 @@ class Trainer:
             higher_actions=np.asarray(higher_actions, np.float32),
             behaviour_logp=np.asarray(logps, np.float32),
             success=bool(info["is_success"]),
+            branches=branches,
         )
 
     # -- preference data --------------------------------------------------------------------------
@@ -306,27 +360,37 @@ class Trainer:
         """Non-overlapping segments of ``segment_length`` higher-level steps, with the teacher's measure."""
         k, length = self.k, self.config.segment_steps()
         windows = np.arange(self.higher_steps)[:, None] * k + np.arange(k + 1)  # (H, k + 1) step indices
-        achieved = episode.achieved[windows]
-        progress = self.task.progress(self.env, achieved)  # env still holds this episode's maze and goal
         segments = []
         for start in range(0, self.higher_steps - length + 1, length):
             steps = slice(start, start + length)
-            segments.append(
-                Segment(
-                    env=self.config.env,
-                    episode=self.episodes,
-                    start_step=start,
-                    desired_goal=episode.desired_goal,
-                    higher_obs=episode.state[windows[steps, 0]],
-                    subgoals=episode.subgoals[steps],
-                    achieved=achieved[steps],
-                    replay_states=episode.replay_states[windows[steps]],
-                    step_rewards=progress[steps].astype(np.float32),
-                    context=episode.context,
-                    behaviour_logp=None if self.config.algo == "hier" else episode.behaviour_logp[steps],
-                )
-            )
+            segments.append(self.segment(episode, start, episode.subgoals[steps], episode.achieved[windows[steps]],
+                                         episode.replay_states[windows[steps]], episode.behaviour_logp[steps]))
         return segments
+
+    def branch_segments(self, episode: Episode) -> list[Segment]:
+        """Branch pairing: each branch as a one-step segment; it starts from the same state as the
+        episode's own step there (``cut_segments``' segment of that step), its pair."""
+        return [self.segment(episode, b.step, b.subgoal[None], b.achieved[None], b.replay_states[None],
+                             np.array([b.behaviour_logp], np.float32)) for b in episode.branches]
+
+    def segment(self, episode: Episode, start: int, subgoals: np.ndarray, achieved: np.ndarray,
+                replay_states: np.ndarray, behaviour_logp: np.ndarray) -> Segment:
+        """The segment of ``episode`` from higher-level step ``start`` with these L subgoals, achieved
+        goals (L, k + 1, G), physics states (L, k + 1, Q) and behaviour log-probabilities (L,)."""
+        length = len(subgoals)
+        return Segment(
+            env=self.config.env,
+            episode=self.episodes,
+            start_step=start,
+            desired_goal=episode.desired_goal,
+            higher_obs=episode.state[start * self.k : (start + length) * self.k : self.k],
+            subgoals=subgoals,
+            achieved=achieved,
+            replay_states=replay_states,
+            step_rewards=self.task.progress(self.env, achieved).astype(np.float32),  # env holds this maze and goal
+            context=episode.context,
+            behaviour_logp=None if self.config.algo == "hier" else behaviour_logp,
+        )
 
     def send_pairs(self, pairs: list[tuple[Segment, Segment]]) -> None:
         """Store pairs (and their segments not stored yet); a scripted teacher labels them at once,
@@ -538,18 +602,30 @@ class Trainer:
         With ``--twin-explore one`` (DIPPER variants) both rollouts follow π_U's mean except at one
         higher-level step j (the same in both, from the twin's seed), where each draws its own
         subgoal: up to j they are the same rollout, so the pair compares two subgoals proposed in
-        one state s_j, where eq. 15's log Z(s_j) cancels exactly."""
-        branch = None
+        one state s_j, where eq. 15's log Z(s_j) cancels exactly. With branch pairing, a DIPPER
+        variant's rollout branches at ``branches_per_episode`` higher-level steps drawn at random."""
+        if self.config.pairing == "branch":
+            learns = self.config.algo not in ("hier", "oracle")  # the others learn nothing from labels
+            steps = self.rng.choice(self.higher_steps, size=self.config.branches_per_episode, replace=False)
+            return self.run_episode(self.env, obs, explore=True, branch_steps=set(steps.tolist()) if learns else None)
+        explore_at = None
         if self.config.pairing == "same-start" and self.config.twin_explore == "one" and self.config.algo != "hier":
-            branch = {self.twin_seed % self.higher_steps}
+            explore_at = {self.twin_seed % self.higher_steps}
         if self.config.pairing != "same-start" or self.config.twin_noise != "common":
-            return self.run_episode(self.env, obs, explore=True, explore_subgoals=branch)
+            return self.run_episode(self.env, obs, explore=True, explore_subgoals=explore_at)
         with self.lower.acting_noise(self.twin_seed):
-            return self.run_episode(self.env, obs, explore=True, explore_subgoals=branch)
+            return self.run_episode(self.env, obs, explore=True, explore_subgoals=explore_at)
 
-    def collect_pairs(self, segments: list[Segment]) -> None:
-        """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first
-        (left and right drawn at random); random pairing: a feedback round every feedback_every episodes."""
+    def collect_pairs(self, segments: list[Segment], branches: list[Segment]) -> None:
+        """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first;
+        branch pairing: each branch with the episode's own step there (left and right drawn at random
+        in both); random pairing: a feedback round every feedback_every episodes."""
+        if self.config.pairing == "branch":
+            own = {segment.start_step: segment for segment in segments}
+            pairs = [(own[b.start_step], b) for b in branches]
+            if pairs:
+                self.send_pairs([(a, b) if self.rng.random() < 0.5 else (b, a) for a, b in pairs])
+            return
         if self.config.pairing == "same-start":
             if not self.twin_first:
                 self.twin_first = segments
@@ -565,7 +641,7 @@ class Trainer:
     def train_episode(self) -> Episode:
         obs = self.reset_env()
         episode = self.twin_rollout(obs)
-        self.env_steps += len(episode.action)
+        self.env_steps += len(episode.action) + self.k * len(episode.branches)
 
         self.lower_buffer.store_episode(episode.context, episode.state, episode.achieved,
                                         np.repeat(episode.subgoals, self.k, axis=0), episode.action)
@@ -581,9 +657,9 @@ class Trainer:
             sample = self.higher_buffer.sample(self.higher_steps, self.rng)
             self.higher_sac.update_normalizers(sample.obs, sample.goal)
 
-        segments = self.cut_segments(episode)
+        segments, branches = self.cut_segments(episode), self.branch_segments(episode)
         self.episodes += 1
-        self.collect_pairs(segments)
+        self.collect_pairs(segments, branches)
         self.ingest_labels()
         self.last_losses = {**self.lower_update(), **self.higher_update()} or self.last_losses
         self.recent["success"].append(float(episode.success))
