@@ -50,3 +50,18 @@ def test_init_log_std_sets_the_first_spread():
     torch.testing.assert_close(log_std, torch.full_like(log_std, -1.5), atol=0.05, rtol=0)
     samples = policy.sample(torch.zeros(4000, 4), torch.full((4000, 2), 0.5))
     assert 0.05 < float(samples.detach().std()) < 0.15  # e^-1.5 = 0.22 in u, halved by the box scaling at its centre
+
+
+def test_widen_spreads_one_draw_and_leaves_the_policy_alone():
+    """``sample(widen=w)`` (the branch's alternative subgoal) draws u with σ · e^w; the policy's own
+    log-probability and its mean are unchanged."""
+    torch.manual_seed(2)
+    policy = SubgoalPolicy(4, np.zeros(2), np.ones(2), hidden=8, layers=1, init_log_std=-2.0)
+    inputs, anchor = torch.zeros(20_000, 4), torch.full((20_000, 2), 0.5)
+    u = {w: policy._unsquash(policy.sample(inputs, anchor, widen=w).detach(), margin=1e-6) for w in (0.0, 1.0)}
+    ratio = float(u[1.0].std() / u[0.0].std())
+    assert abs(ratio - np.e) < 0.1
+    subgoal = torch.full((1, 2), 0.6)
+    before = policy.log_prob(inputs[:1], subgoal, anchor[:1])
+    policy.sample(inputs, anchor, widen=3.0)
+    torch.testing.assert_close(policy.log_prob(inputs[:1], subgoal, anchor[:1]), before)

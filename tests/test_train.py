@@ -187,7 +187,7 @@ def test_twins_share_the_primitives_exploration_noise(tmp_path, noise, monkeypat
     trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="same-start", segment_length=0, twin_noise=noise),
                       Store.for_run(tmp_path))
     propose = trainer.propose_subgoal
-    monkeypatch.setattr(trainer, "propose_subgoal", lambda obs, explore, env=None: propose(obs, False, env))
+    monkeypatch.setattr(trainer, "propose_subgoal", lambda obs, explore, env=None, **kw: propose(obs, False, env))
     first = trainer.twin_rollout(trainer.reset_env())
     second = trainer.twin_rollout(trainer.reset_env())  # the same twin: its seed is kept until it is paired
     np.testing.assert_array_equal(first.subgoals[0], second.subgoals[0])
@@ -258,7 +258,7 @@ def test_a_branch_starts_from_the_restored_state(tmp_path, noise, monkeypatch):
     trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, twin_noise=noise),
                       Store.for_run(tmp_path))
     propose = trainer.propose_subgoal
-    monkeypatch.setattr(trainer, "propose_subgoal", lambda obs, explore, env=None: propose(obs, False, env))
+    monkeypatch.setattr(trainer, "propose_subgoal", lambda obs, explore, env=None, **kw: propose(obs, False, env))
     episode = trainer.twin_rollout(trainer.reset_env())
     assert len(episode.branches) == 3
     k = trainer.k

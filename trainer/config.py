@@ -64,6 +64,9 @@ class TrainConfig:
     """branch pairing: higher-level steps per episode where, from the saved physics state, a second
     subgoal drawn from π_U is chased for k steps beside the one the episode goes on with; the two
     one-step segments are a pair (the branch's k steps count as env steps, not as replay)"""
+    branch_widen: float = 0.0
+    """branch pairing: nats added to π_U's log σ when the branch's subgoal is drawn, so a pair can
+    compare π_U's own choice with a farther alternative (0: the same π_U)"""
     twin_noise: str = "common"
     """same-start and branch pairing: common (both rollouts of a twin get the same primitive exploration noise,
     so they differ by π_U's subgoals) or independent"""

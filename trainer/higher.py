@@ -66,8 +66,10 @@ class SubgoalPolicy(nn.Module):
         log_det = 2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)
         return (gaussian - log_det).sum(dim=-1)
 
-    def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False) -> torch.Tensor:
-        """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy."""
+    def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False,
+               widen: float = 0.0) -> torch.Tensor:
+        """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy.
+        ``widen`` adds that many nats to log σ for this draw (an exploratory alternative)."""
         mean, log_std = self.gaussian(inputs, anchor)
-        u = mean if deterministic else mean + log_std.exp() * torch.randn_like(mean)
+        u = mean if deterministic else mean + (log_std + widen).exp() * torch.randn_like(mean)
         return self._squash(u)

@@ -255,8 +255,10 @@ class Trainer:
         base = achieved if self.config.subgoal_anchor == "state" else self.subgoal_low + half
         return np.clip(base + action * half, self.subgoal_low, self.subgoal_high).astype(np.float32)
 
-    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool, env=None) -> tuple[np.ndarray, np.ndarray, float]:
+    def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool, env=None,
+                        widen: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
         """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER).
+        ``widen`` draws DIPPER's subgoal with log σ raised by that much (its log π_U stays π_U's own).
 
         ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path."""
         goal = obs["desired_goal"]
@@ -270,7 +272,7 @@ class Trainer:
         anchor_t = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
         with torch.no_grad():
             inputs = self.higher_inputs(obs["observation"], goal)
-            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore)
+            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore, widen=widen)
             logp = float(self.policy.log_prob(inputs, subgoal, anchor_t))
         subgoal = subgoal.numpy()
         return subgoal, np.zeros_like(subgoal), logp
@@ -290,11 +292,12 @@ class Trainer:
         return obs, info, trace
 
     def branch(self, env, obs: dict, step: int, noise_seed: int | None) -> Branch:
-        """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``), chase it for
-        k steps from here and put the physics state back."""
+        """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``; log σ raised by
+        ``--branch-widen``), chase it for k steps from here and put the physics state back. Its
+        stored log-probability is π_U's own, DPO's reference (the policy that collected the pair)."""
         unwrapped = env.unwrapped
         saved = unwrapped.get_replay_state()
-        subgoal, _, logp = self.propose_subgoal(obs, True, env=env)
+        subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen)
         with self.noise(noise_seed):
             _, _, trace = self.chase(env, obs, subgoal, explore=True, raw=True)
         unwrapped.set_replay_state(obs["observation"][self.state_dim :], obs["desired_goal"], saved)
