@@ -112,6 +112,7 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8000,
     viser_port: int = 8080,
+    undo_seconds: float = 600.0,
 ) -> None:
     """Start the trainer, the labelling web app and print the page's address.
 
@@ -124,7 +125,9 @@ def serve(
         host: address to bind (127.0.0.1: this machine only).
         port: port of the labelling page and the REST API.
         viser_port: port of the 3-D research view (viser): live rollouts, pairs in 3-D.
+        undo_seconds: how long after answering an annotator may undo the answer (0: never).
     """
+    import dataclasses
     import multiprocessing
 
     import uvicorn
@@ -138,7 +141,7 @@ def serve(
     config.run_dir = str(run_dir)
     _check_port_free(host, port, "--port")
     try:
-        settings = Settings.from_env(run_dir=run_dir)
+        settings = dataclasses.replace(Settings.from_env(run_dir=run_dir), undo_seconds=undo_seconds)
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None
     spawn = multiprocessing.get_context("spawn")

@@ -6,6 +6,7 @@
 | ``DIPPER_DATABASE_URL`` | SQLite ``run_dir/dipper.db`` | any SQLAlchemy URL of the store |
 | ``DIPPER_ADMIN_TOKEN`` | generated at start | bearer token of ``GET /api/labels/export`` |
 | ``DIPPER_LEASE_SECONDS`` | 60 | how long a pair handed to an annotator is kept from the others |
+| ``DIPPER_UNDO_SECONDS`` | 600 | how long after answering an annotator may undo the answer (``DELETE /api/labels/{id}``); 0: never |
 | ``DIPPER_MAX_BODY_BYTES`` | 16384 | largest request body accepted (413 above it) |
 | ``DIPPER_CLIP_DIR`` | ``run_dir/clips`` | folder of rendered clips, ``<segment_id>.mp4`` |
 | ``DIPPER_RENDER_CLIPS`` | ``1`` | run the clip worker (``app.clip_worker``); ``0`` serves only clips already rendered |
@@ -27,6 +28,7 @@ from db.store import DATABASE_FILE
 
 DEFAULT_RUN_DIR = "runs/web__maze__dipper-feasible__0"  # the Makefile's SERVE_DIR (`make run`)
 DEFAULT_LEASE_SECONDS = 60.0
+DEFAULT_UNDO_SECONDS = 600.0
 DEFAULT_MAX_BODY_BYTES = 16 * 1024
 DEFAULT_CLIPS_AHEAD = 4
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
@@ -44,6 +46,7 @@ class Settings:
     admin_token: str = dataclasses.field(repr=False)
     admin_token_generated: bool = False
     lease_seconds: float = DEFAULT_LEASE_SECONDS
+    undo_seconds: float = DEFAULT_UNDO_SECONDS  # an answer may be undone by its annotator this long after it
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
     clip_dir: Path | None = None  # None: run_dir / "clips"
     render_clips: bool = True  # run the clip worker in the app's lifespan (tests turn it off)
@@ -58,6 +61,9 @@ class Settings:
             raise SettingsError(
                 f"DIPPER_LEASE_SECONDS must be > 0 and at most {MAX_LEASE_SECONDS:.0f}; got {self.lease_seconds}"
             )
+        if not 0 <= self.undo_seconds < float("inf"):
+            raise SettingsError(f"the undo window (--undo-seconds, DIPPER_UNDO_SECONDS) must be 0 (no undo) or a "
+                                f"number of seconds; got {self.undo_seconds}")
         if self.max_body_bytes <= 0:
             raise SettingsError(f"DIPPER_MAX_BODY_BYTES must be a positive number of bytes; got {self.max_body_bytes}")
         if self.clips_ahead < 0:
@@ -79,6 +85,7 @@ class Settings:
         folder = Path(run_dir if run_dir is not None else env.get("DIPPER_RUN_DIR") or DEFAULT_RUN_DIR)
         overrides: dict = {
             "lease_seconds": _number(env, "DIPPER_LEASE_SECONDS", float, DEFAULT_LEASE_SECONDS),
+            "undo_seconds": _number(env, "DIPPER_UNDO_SECONDS", float, DEFAULT_UNDO_SECONDS),
             "max_body_bytes": _number(env, "DIPPER_MAX_BODY_BYTES", int, DEFAULT_MAX_BODY_BYTES),
         }
         if env.get("DIPPER_DATABASE_URL"):
@@ -113,4 +120,4 @@ def _flag(env: Mapping[str, str], name: str) -> bool:
     raise SettingsError(f"{name}={env[name]!r} is not a yes/no value; use 1 or 0")
 
 
-__all__ = ["DEFAULT_LEASE_SECONDS", "DEFAULT_MAX_BODY_BYTES", "Settings", "SettingsError"]
+__all__ = ["DEFAULT_LEASE_SECONDS", "DEFAULT_MAX_BODY_BYTES", "DEFAULT_UNDO_SECONDS", "Settings", "SettingsError"]

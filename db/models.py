@@ -9,10 +9,11 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     LargeBinary,
     String,
-    UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -47,10 +48,19 @@ class PairRow(Base):
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
+NOT_RETRACTED = text("retracted_at IS NULL")
+RETRACTED = text("retracted_at IS NOT NULL")
+
+
 class LabelRow(Base):
+    """One answer. An undone answer keeps its row with ``retracted_at`` set (the retraction's record);
+    only answers not retracted count, so an annotator may answer a pair again after undoing."""
+
     __tablename__ = "labels"
     __table_args__ = (
-        UniqueConstraint("pair_id", "annotator", name="one_label_per_annotator"),
+        Index("one_label_per_annotator", "pair_id", "annotator", unique=True,
+              sqlite_where=NOT_RETRACTED, postgresql_where=NOT_RETRACTED),
+        Index("retracted_labels", "retracted_at", sqlite_where=RETRACTED, postgresql_where=RETRACTED),
         CheckConstraint("preference IN ('left', 'right', 'equal', 'skip')", name="known_preference"),
     )
 
@@ -61,4 +71,5 @@ class LabelRow(Base):
     p_left: Mapped[float | None] = mapped_column(Float, nullable=True)  # P(segment 1 preferred)
     shown_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     answered_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    retracted_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)  # undone then
 

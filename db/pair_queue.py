@@ -49,6 +49,7 @@ class PairQueue:
         self._leases: dict[int, Lease] = {}  # pair id -> its latest lease (expired or not)
         self._held: dict[str, Lease] = {}  # annotator -> their latest lease
         self._shown: dict[tuple[int, str], dt.datetime] = {}  # (pair id, annotator) -> first showing, until labelled
+        self._again: dict[str, int] = {}  # annotator -> the pair whose answer they undid: shown to them next
 
     # -- what the store tells it --------------------------------------------------------------
     def add_pairs(self, rows: Iterable[tuple[int, int, int]]) -> None:
@@ -73,6 +74,21 @@ class PairQueue:
             if self._held.get(annotator) is not None and self._held[annotator].pair_id == pair_id:
                 del self._held[annotator]
 
+    def retract_label(self, pair_id: int, annotator: str) -> None:
+        """``annotator`` undid their answer on ``pair_id``: they may answer it again, it is the next
+        pair they are shown, and the lease on the pair they were shown meanwhile ends."""
+        labellers = self._labellers.get(pair_id, set())
+        labellers.discard(annotator)
+        position = self._position.get(pair_id)
+        if position is not None:
+            if not labellers:  # unlabelled again: the skip chains may jump over it, so rebuild them (undo is rare)
+                self._skip_to = [i + 1 if self._labellers.get(pair[0]) else i for i, pair in enumerate(self.pairs)]
+            self._labelled_from[annotator] = min(self._labelled_from.get(annotator, 0), position)
+        held = self._held.pop(annotator, None)
+        if held is not None and self._leases.get(held.pair_id) is held:
+            del self._leases[held.pair_id]
+        self._again[annotator] = pair_id
+
     def shown_at(self, pair_id: int, annotator: str) -> dt.datetime | None:
         """When ``pair_id`` was first shown to ``annotator`` (None if never, or since labelled)."""
         return self._shown.get((pair_id, annotator))
@@ -83,13 +99,18 @@ class PairQueue:
 
     # -- handing pairs out --------------------------------------------------------------------
     def next_pair(self, annotator: str, now: dt.datetime, lease_seconds: float) -> Lease | None:
-        """The order of ``Store.next_pair``: the pair they hold, the oldest unlabelled pair, the
+        """The order of ``Store.next_pair``: the pair they hold, the pair whose answer they just
+        undid (even when leased to another: it is theirs to correct), the oldest unlabelled pair, the
         oldest pair only others labelled; never one leased to someone else, never one they labelled."""
         until = now + dt.timedelta(seconds=lease_seconds)
         held = self._held.get(annotator)
         if held is not None and held.leased_until > now:
             return self._lease(dataclasses.replace(held, leased_until=until))
-        position = self._first_free_unlabelled(annotator, now)
+        again = self._again.pop(annotator, None)
+        if again is not None and again in self._position and annotator not in self._labellers.get(again, ()):
+            position = self._position[again]
+        else:
+            position = self._first_free_unlabelled(annotator, now)
         if position is None:  # unlabelled pairs left are leased to others, so: pairs they did not label
             mine = self._labelled_from[annotator] = self._skip(self._labelled_from.get(annotator, 0),
                                                                lambda labellers: annotator in labellers)
@@ -108,8 +129,8 @@ class PairQueue:
         return self._labellers.get(self.pairs[position][0], ())
 
     def _skip(self, position: int, done: Callable[[set[str]], bool]) -> int:
-        """The first position from ``position`` on whose pair is not ``done``. Labels are never taken
-        back, so a done prefix stays done and later scans start after it."""
+        """The first position from ``position`` on whose pair is not ``done``. A done prefix stays done
+        (an undo moves the annotator's start back, ``retract_label``), so later scans start after it."""
         while position < len(self.pairs) and done(self._labellers_at(position)):
             position += 1
         return position

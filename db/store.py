@@ -5,7 +5,9 @@ SQLite runs in WAL mode with ``synchronous=FULL``: a label that was acknowledged
 
 The web app hands pairs out with ``next_pair`` (leases kept in memory, see ``db/pair_queue.py``)
 and stores answers with ``add_label`` or ``submit_label`` (group commit on one writer thread, see
-``db/label_writer.py``), which take ``shown_at`` from that lease.
+``db/label_writer.py``), which take ``shown_at`` from that lease. ``retract_label`` undoes an
+answer: its row stays, with ``retracted_at`` set, and every count and read but the export's
+``include_retracted`` leaves it out.
 """
 
 from __future__ import annotations
@@ -19,9 +21,10 @@ from collections.abc import Iterable, Sequence
 from concurrent.futures import Future
 from pathlib import Path
 
-from sqlalchemy import bindparam, create_engine, event, exists, func, select
+from sqlalchemy import bindparam, create_engine, event, exists, func, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import sessionmaker
+from sqlalchemy.schema import CreateIndex, CreateTable
 
 from db.label_writer import LABELS, DuplicateLabelError, LabelWriter, UnknownPairError
 from db.models import Base, PairRow, SegmentRow, utcnow
@@ -35,7 +38,8 @@ READ_EVERY_SECONDS = 0.05  # how stale next_pair may be about pairs and labels o
 _PAIRS_AFTER = (select(PAIRS.c.id, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
                 .where(PAIRS.c.id > bindparam("after")).order_by(PAIRS.c.id))
 _LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
-                 .where(LABELS.c.id > bindparam("after")).order_by(LABELS.c.id))
+                 .where(LABELS.c.id > bindparam("after"), LABELS.c.retracted_at.is_(None)).order_by(LABELS.c.id))
+_STANDING = LABELS.c.retracted_at.is_(None)  # a label that was not undone
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +55,35 @@ class LabelRecord:
     answered_at: dt.datetime
     segment_1_id: int  # shown on the left
     segment_2_id: int  # shown on the right
+    retracted_at: dt.datetime | None = None  # when its annotator undid it (None: it stands)
+
+
+class RetractionError(Exception):
+    """Why ``Store.retract_label`` refused; ``label`` is the stored label (None when unknown)."""
+
+    def __init__(self, message: str, label: LabelRecord | None = None) -> None:
+        super().__init__(message)
+        self.label = label
+
+
+class UnknownLabelError(RetractionError, LookupError):
+    """No label has this id."""
+
+
+class AlreadyRetractedError(RetractionError):
+    """The label was undone before."""
+
+
+class NotYourLabelError(RetractionError, PermissionError):
+    """Another annotator gave this label."""
+
+
+class UndoTooLateError(RetractionError):
+    """The label is older than the undo window."""
+
+
+class StoreSchemaError(RuntimeError):
+    """The store was made by an older dipper and cannot be upgraded here; the message says how."""
 
 
 def as_utc(moment: dt.datetime) -> dt.datetime:
@@ -81,12 +114,62 @@ def _make_engine(url: str) -> Engine:
     return engine
 
 
+def _upgrade_labels_table(engine: Engine) -> None:
+    """Give a labels table made before undo its ``retracted_at`` column.
+
+    Such a table has a table-level UNIQUE (pair_id, annotator), which would forbid answering an
+    undone pair again, and SQLite cannot drop a constraint: the table is rebuilt in one IMMEDIATE
+    transaction (SQLite's documented procedure: new table, copy, drop, rename; ids and times kept),
+    so two processes opening an old store at once upgrade it once. Other databases are refused
+    with the SQL that upgrades them.
+    """
+    with engine.connect() as connection:
+        if not engine.dialect.has_table(connection, "labels"):
+            return
+        if "retracted_at" in {column["name"] for column in engine.dialect.get_columns(connection, "labels")}:
+            return
+    if engine.dialect.name != "sqlite":
+        raise StoreSchemaError(
+            f"the labels table of {engine.url.render_as_string(hide_password=True)} was made before undo (it has no "
+            "retracted_at column); upgrade it with `ALTER TABLE labels ADD COLUMN retracted_at TIMESTAMP WITH TIME "
+            "ZONE`, drop the constraint one_label_per_annotator and `CREATE UNIQUE INDEX one_label_per_annotator ON "
+            "labels (pair_id, annotator) WHERE retracted_at IS NULL`, or point DIPPER_DATABASE_URL at a new database"
+        )
+    columns = ", ".join(column.name for column in LABELS.columns if column.name != "retracted_at")
+    raw = engine.raw_connection()
+    try:
+        sqlite = raw.driver_connection
+        isolation_level, sqlite.isolation_level = sqlite.isolation_level, None  # only the BEGIN below
+        cursor = sqlite.cursor()
+        cursor.execute("BEGIN IMMEDIATE")
+        try:
+            if "retracted_at" not in {row[1] for row in cursor.execute("PRAGMA table_info(labels)")}:
+                cursor.execute("ALTER TABLE labels RENAME TO labels_before_undo")
+                for (index,) in cursor.execute("SELECT name FROM sqlite_master WHERE type = 'index' AND "
+                                               "tbl_name = 'labels_before_undo' AND sql IS NOT NULL").fetchall():
+                    cursor.execute(f'DROP INDEX "{index}"')
+                cursor.execute(str(CreateTable(LABELS).compile(engine)))
+                for index in LABELS.indexes:
+                    cursor.execute(str(CreateIndex(index).compile(engine)))
+                cursor.execute(f"INSERT INTO labels ({columns}) SELECT {columns} FROM labels_before_undo ORDER BY id")
+                cursor.execute("DROP TABLE labels_before_undo")
+            cursor.execute("COMMIT")
+        except BaseException:
+            cursor.execute("ROLLBACK")
+            raise
+        finally:
+            sqlite.isolation_level = isolation_level  # as the pool's other users expect it
+    finally:
+        raw.close()
+
+
 class Store:
     """The preference store of one run."""
 
     def __init__(self, url: str) -> None:
         self.url = url
         self.engine = _make_engine(url)
+        _upgrade_labels_table(self.engine)
         Base.metadata.create_all(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._queue = PairQueue()  # this process's leases and hand-out order
@@ -197,6 +280,41 @@ class Store:
         with self._queue_lock:
             self._queue.add_labels((row["pair_id"], row["annotator"]) for row in rows)
 
+    def retract_label(
+        self, label_id: int, annotator: str, now: dt.datetime | None = None, within_seconds: float = 600.0
+    ) -> LabelRecord:
+        """Undo ``annotator``'s label ``label_id`` given at most ``within_seconds`` before ``now``.
+
+        Nothing is deleted: the row keeps its answer and gets ``retracted_at = now``. From then on it
+        is left out of every count and read (the trainer drops it from its DPO data at its next
+        poll, ``retracted_label_ids``), the annotator may answer the pair again, and ``next_pair``
+        shows them that pair next. Raises ``UnknownLabelError``, ``NotYourLabelError``,
+        ``AlreadyRetractedError`` or ``UndoTooLateError`` (in that order of checks) and changes nothing.
+        """
+        now = as_utc(now) if now is not None else utcnow()
+        (label,) = self._label_records(LABELS.c.id == label_id) or (None,)
+        if label is None:
+            raise UnknownLabelError(f"label {label_id} does not exist")
+        if label.annotator != annotator:
+            raise NotYourLabelError(f"label {label_id} was given by another annotator", label)
+        if label.retracted_at is not None:
+            raise AlreadyRetractedError(f"label {label_id} was undone at {label.retracted_at.isoformat()}", label)
+        if (now - label.answered_at).total_seconds() > within_seconds:
+            raise UndoTooLateError(f"label {label_id} was given more than {within_seconds:g} s ago", label)
+        with self.engine.begin() as connection:
+            undone = connection.execute(update(LABELS).where(LABELS.c.id == label_id, _STANDING)
+                                        .values(retracted_at=now)).rowcount
+        if not undone:  # a concurrent undo of the same label came first
+            raise AlreadyRetractedError(f"label {label_id} was undone just now", label)
+        with self._queue_lock:
+            self._queue.retract_label(label.pair_id, annotator)
+        return dataclasses.replace(label, retracted_at=now)
+
+    def retracted_label_ids(self) -> set[int]:
+        """Ids of every label that was undone (few: an index holds just them)."""
+        with self.engine.connect() as connection:
+            return set(connection.execute(select(LABELS.c.id).where(LABELS.c.retracted_at.is_not(None))).scalars())
+
     # -- handing pairs out ------------------------------------------------------------------------
     def next_pair(
         self, annotator: str, now: dt.datetime | None = None, lease_seconds: float = 60.0
@@ -243,19 +361,26 @@ class Store:
     def queue_counts(self, now: dt.datetime | None = None) -> dict[str, int]:
         """``pairs_ready``: pairs nobody has labelled yet; ``pairs_leased``: pairs on someone's screen now."""
         now = as_utc(now) if now is not None else utcnow()
-        unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id)
+        unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)
         with self.engine.connect() as connection:
             ready = connection.execute(select(func.count()).select_from(PAIRS).where(unlabelled)).scalar_one()
         with self._queue_lock:
             return {"pairs_ready": ready, "pairs_leased": self._queue.leased(now)}
 
-    def label_records(self, after: int = 0, limit: int | None = None) -> list[LabelRecord]:
-        """Labels with id > ``after``, oldest first, at most ``limit``, with times and segment ids."""
+    def label_records(
+        self, after: int = 0, limit: int | None = None, include_retracted: bool = False
+    ) -> list[LabelRecord]:
+        """Labels with id > ``after``, oldest first, at most ``limit``, with times and segment ids;
+        undone labels only with ``include_retracted``."""
+        return self._label_records(LABELS.c.id > after, *(() if include_retracted else (_STANDING,)), limit=limit)
+
+    def _label_records(self, *where, limit: int | None = None) -> list[LabelRecord]:
         query = (
             select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator, LABELS.c.preference, LABELS.c.p_left,
-                   LABELS.c.shown_at, LABELS.c.answered_at, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
+                   LABELS.c.shown_at, LABELS.c.answered_at, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id,
+                   LABELS.c.retracted_at)
             .join(PAIRS, LABELS.c.pair_id == PAIRS.c.id)
-            .where(LABELS.c.id > after)
+            .where(*where)
             .order_by(LABELS.c.id)
             .limit(limit)
         )
@@ -266,30 +391,39 @@ class Store:
                 **row._asdict(),
                 "shown_at": as_utc(row.shown_at) if row.shown_at is not None else None,
                 "answered_at": as_utc(row.answered_at),
+                "retracted_at": as_utc(row.retracted_at) if row.retracted_at is not None else None,
             })
             for row in rows
         ]
 
     def label_count(self, annotator: str) -> int:
-        """How many labels ``annotator`` has given."""
+        """How many labels ``annotator`` has given and not undone."""
         with self._sessions() as session:
-            return session.scalar(select(func.count()).select_from(LABELS).where(LABELS.c.annotator == annotator)) or 0
+            return session.scalar(select(func.count()).select_from(LABELS)
+                                  .where(LABELS.c.annotator == annotator, _STANDING)) or 0
 
     def counts(self) -> dict[str, int]:
+        """Segments, pairs and labels in the store (undone labels left out)."""
         with self._sessions() as session:
             return {
                 "segments": session.scalar(select(func.count()).select_from(SegmentRow)) or 0,
                 "pairs": session.scalar(select(func.count()).select_from(PairRow)) or 0,
-                "labels": session.scalar(select(func.count()).select_from(LABELS)) or 0,
+                "labels": session.scalar(select(func.count()).select_from(LABELS).where(_STANDING)) or 0,
             }
 
 
 __all__ = [
     "DATABASE_FILE",
+    "AlreadyRetractedError",
     "DuplicateLabelError",
     "LabelRecord",
     "Lease",
+    "NotYourLabelError",
+    "RetractionError",
     "Store",
+    "StoreSchemaError",
+    "UndoTooLateError",
+    "UnknownLabelError",
     "UnknownPairError",
     "as_utc",
     "utcnow",

@@ -79,12 +79,14 @@ class PreferenceDataset:
         self.subgoals: list[np.ndarray] = []  # (2, L, G)
         self.reference: list[np.ndarray] = []  # (2, L) behaviour log π_U (zeros where none was stored)
         self.preference: list[float] = []
-        self.segment_ids: set[int] = set()
+        self.label_ids: list[int | None] = []  # the store's label behind each pair (None: not from the store)
+        self.segment_ids: set[int] = set()  # every segment in a pair here
+        self._pair_segments: list[set[int]] = []  # each pair's
 
     def __len__(self) -> int:
         return len(self.preference)
 
-    def add(self, first: Segment, second: Segment, preference: float) -> None:
+    def add(self, first: Segment, second: Segment, preference: float, label_id: int | None = None) -> None:
         pair = (first, second)
         self.obs.append(np.stack([segment_observations(s) for s in pair]))
         self.goal.append(np.stack([s.desired_goal for s in pair]))
@@ -93,7 +95,20 @@ class PreferenceDataset:
         self.reference.append(np.stack([s.behaviour_logp if s.behaviour_logp is not None
                                         else np.zeros(s.num_steps, np.float32) for s in pair]))
         self.preference.append(preference)
+        self.label_ids.append(label_id)
         self.segment_ids.update(s.id for s in pair if s.id is not None)
+        self._pair_segments.append({s.id for s in pair if s.id is not None})
+
+    def remove(self, label_ids: set[int]) -> int:
+        """Drop the pairs of these labels (undone by their annotators); returns how many went."""
+        keep = [i for i, label_id in enumerate(self.label_ids) if label_id not in label_ids]
+        dropped = len(self) - len(keep)
+        if dropped:
+            for items in (self.obs, self.goal, self.achieved, self.subgoals, self.reference, self.preference,
+                          self.label_ids, self._pair_segments):
+                items[:] = [items[i] for i in keep]
+            self.segment_ids = set().union(*self._pair_segments)
+        return dropped
 
     def strict_share(self) -> float:
         """Share of labels that are "left" or "right" (not "equal")."""
@@ -186,6 +201,7 @@ class Trainer:
         self.labels_given = 0  # by the in-process teacher, counted against the budget
         self.last_label_id = 0
         self.labels_seen = 0  # every label read from the store, "skip" included
+        self.retracted_label_ids: set[int] = set()  # labels undone in the store, dropped from the datasets
         self.status_dir: Path | None = None  # where poll_labels reports what it read (train() sets it)
         self._polled_at = -float("inf")
         self.sent_pairs = False  # this process has sent no pairs yet
@@ -362,12 +378,18 @@ class Trainer:
         self.send_pairs(pairs)
 
     def ingest_labels(self) -> int:
-        """Fold every label stored since the last call into the DPO dataset ("skip" is dropped).
+        """Fold every label stored since the last call into the DPO dataset ("skip" is dropped), and
+        drop the labels their annotators undid since (``Store.retract_label``) from it and from ``held_out``.
 
         A ``holdout_share`` of labelled pairs (a fixed hash of the pair id) goes to ``held_out``
         instead, and so does every later pair that shares a segment with one of them: no held-out
         segment is ever in a training pair. A pair that would join the two sets goes to neither.
         """
+        undone = self.store.retracted_label_ids() - self.retracted_label_ids
+        if undone:
+            self.retracted_label_ids |= undone
+            self.preferences.remove(undone)
+            self.held_out.remove(undone)
         labels = self.store.label_records(self.last_label_id)
         self.labels_seen += len(labels)
         for label in labels:
@@ -380,10 +402,10 @@ class Trainer:
                 continue
             first, second = (self._segment(i) for i in (label.segment_1_id, label.segment_2_id))
             if in_held or (not in_train and is_held_out(label.pair_id, self.config.holdout_share)):
-                self.held_out.add(first, second, label.p_left)
+                self.held_out.add(first, second, label.p_left, label.id)
             else:
-                self.preferences.add(first, second, label.p_left)
-        return len(labels)
+                self.preferences.add(first, second, label.p_left, label.id)
+        return len(labels) + len(undone)
 
     def poll_labels(self) -> None:
         """``ingest_labels`` at most every ``LABEL_POLL_SECONDS``, called mid-episode (each subgoal,

@@ -57,7 +57,7 @@ assert tuple(LabelIn.model_fields["preference"].annotation.__args__) == PREFEREN
 
 
 class LabelCreated(BaseModel):
-    label_id: int
+    label_id: int = Field(description="the stored label; DELETE /api/labels/{label_id}?annotator=NAME undoes it")
 
 
 class SegmentOut(BaseModel):
@@ -103,6 +103,8 @@ class LabelRecordOut(BaseModel):
     answered_at: dt.datetime
     segment_1_id: int = Field(description="the left segment")
     segment_2_id: int = Field(description="the right segment")
+    retracted_at: dt.datetime | None = Field(
+        default=None, description="when its annotator undid it (only with ?include_retracted=true; null: it stands)")
 
 
 class LegendMarkerOut(BaseModel):

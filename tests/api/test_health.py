@@ -18,7 +18,7 @@ def test_openapi_documents_every_endpoint(client):
     spec = client.get("/openapi.json").json()
     assert spec["info"]["title"] == "dipper labelling API" and spec["info"]["version"]
     assert set(spec["paths"]) == {
-        "/api/health", "/api/pairs/next", "/api/labels", "/api/labels/export",
+        "/api/health", "/api/pairs/next", "/api/labels", "/api/labels/{label_id}", "/api/labels/export",
         "/api/segments/{segment_id}", "/api/clips/{clip_name}", "/api/stats",
         "/api/annotators/stats", "/api/legend", "/api/events", "/api/viewer", "/api/viewer/pairs/{pair_id}",
     }
@@ -27,6 +27,7 @@ def test_openapi_documents_every_endpoint(client):
     assert set(label_in["required"]) == {"pair_id", "annotator", "preference"}
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
     assert "409" in spec["paths"]["/api/labels"]["post"]["responses"]
+    assert {"204", "403", "404", "409"} <= set(spec["paths"]["/api/labels/{label_id}"]["delete"]["responses"])
 
 
 def test_unknown_route_and_method_are_json_4xx(client):

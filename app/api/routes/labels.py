@@ -1,15 +1,24 @@
-"""POST /api/labels (an answer) and GET /api/labels/export (every answer, admin only)."""
+"""POST /api/labels (an answer), DELETE /api/labels/{label_id} (its annotator undoes it) and
+GET /api/labels/export (every answer, admin only)."""
 
 import asyncio
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import AdminDep, NowDep, StoreDep
-from app.api.schemas import MAX_ID, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
-from db import DuplicateLabelError, Store, UnknownPairError
+from app.api.deps import AdminDep, NowDep, SettingsDep, StoreDep
+from app.api.schemas import MAX_ID, AnnotatorName, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
+from db import (
+    AlreadyRetractedError,
+    DuplicateLabelError,
+    NotYourLabelError,
+    Store,
+    UndoTooLateError,
+    UnknownLabelError,
+    UnknownPairError,
+)
 
 router = APIRouter(prefix="/api/labels", tags=["labels"])
 
@@ -52,9 +61,56 @@ async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCrea
         ) from None
 
 
-def _export_lines(store: Store, after: int) -> Iterator[bytes]:
+@router.delete(
+    "/{label_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    summary="Undo one's own answer",
+    response_class=Response,
+    responses={
+        status.HTTP_403_FORBIDDEN: {"model": ErrorOut, "description": "another annotator gave this label"},
+        status.HTTP_404_NOT_FOUND: {"model": ErrorOut, "description": "no such label, or it was undone already"},
+        status.HTTP_409_CONFLICT: {"model": ErrorOut, "description": "the label is older than the undo window"},
+        status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"},
+    },
+)
+def undo_label(
+    store: StoreDep,
+    settings: SettingsDep,
+    now: NowDep,
+    label_id: Annotated[int, Path(ge=1, le=MAX_ID, description="the label_id POST /api/labels answered")],
+    annotator: Annotated[AnnotatorName, Query(description="who gave the label; only they may undo it")],
+) -> Response:
+    """Undo a label its annotator gave at most `undo_seconds` ago (`dipper serve --undo-seconds`,
+    default 600). Nothing is deleted: the store keeps the label with its `retracted_at`. It leaves
+    the export (unless `?include_retracted=true`), the counts and, at its next poll (within 2 s),
+    the trainer's DPO data. The annotator may answer the pair again: `GET /api/pairs/next` gives
+    them that pair next.
+    """
+    try:
+        store.retract_label(label_id, annotator, now=now, within_seconds=settings.undo_seconds)
+    except UnknownLabelError:
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"label {label_id} does not exist; undo with the label_id POST /api/labels answered") from None
+    except NotYourLabelError:
+        raise HTTPException(status.HTTP_403_FORBIDDEN,
+                            f"label {label_id} was given by another annotator, not {annotator!r}; only its annotator "
+                            "may undo it: send their name as ?annotator=") from None
+    except AlreadyRetractedError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"{exc}; there is nothing left to undo. Answer the pair again with POST /api/labels") from None
+    except UndoTooLateError as exc:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"label {label_id} was given at {exc.label.answered_at.isoformat()}, more than the undo window of "
+            f"{settings.undo_seconds:g} s ago, so it stays: undo an answer within {settings.undo_seconds:g} s of "
+            "giving it (`dipper serve --undo-seconds` or DIPPER_UNDO_SECONDS sets the window)",
+        ) from None
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+def _export_lines(store: Store, after: int, include_retracted: bool) -> Iterator[bytes]:
     while True:
-        page = store.label_records(after=after, limit=EXPORT_PAGE)
+        page = store.label_records(after=after, limit=EXPORT_PAGE, include_retracted=include_retracted)
         for record in page:
             yield LabelRecordOut(
                 label_id=record.id,
@@ -66,7 +122,8 @@ def _export_lines(store: Store, after: int) -> Iterator[bytes]:
                 answered_at=record.answered_at,
                 segment_1_id=record.segment_1_id,
                 segment_2_id=record.segment_2_id,
-            ).model_dump_json().encode() + b"\n"
+                retracted_at=record.retracted_at,
+            ).model_dump_json(exclude=None if include_retracted else {"retracted_at"}).encode() + b"\n"
         if len(page) < EXPORT_PAGE:
             return
         after = page[-1].id
@@ -88,9 +145,12 @@ def _export_lines(store: Store, after: int) -> Iterator[bytes]:
 def export_labels(
     store: StoreDep,
     after: Annotated[int, Query(ge=0, le=MAX_ID, description="only labels with label_id > after")] = 0,
+    include_retracted: Annotated[bool, Query(description="also the labels their annotators undid")] = False,
 ) -> StreamingResponse:
     """Every label (or those after `after`) as `application/x-ndjson`, one object per line:
     label_id, pair_id, annotator, preference, p_left, shown_at, answered_at, segment_1_id (left)
-    and segment_2_id (right). Needs `Authorization: Bearer <admin token>`.
+    and segment_2_id (right). Undone labels are left out; with `include_retracted=true` they are
+    listed too, and every line has `retracted_at` (null for a label that stands). Needs
+    `Authorization: Bearer <admin token>`.
     """
-    return StreamingResponse(_export_lines(store, after), media_type="application/x-ndjson")
+    return StreamingResponse(_export_lines(store, after, include_retracted), media_type="application/x-ndjson")
