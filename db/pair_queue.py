@@ -105,7 +105,7 @@ class PairQueue:
         until = now + dt.timedelta(seconds=lease_seconds)
         held = self._held.get(annotator)
         if held is not None and held.leased_until > now:
-            return self._lease(dataclasses.replace(held, leased_until=until))
+            return self._lease(dataclasses.replace(held, leased_until=until), now)
         again = self._again.pop(annotator, None)
         if again is not None and again in self._position and annotator not in self._labellers.get(again, ()):
             position = self._position[again]
@@ -119,10 +119,14 @@ class PairQueue:
             return None
         pair_id, left, right = self.pairs[position]
         self._shown[pair_id, annotator] = now  # a fresh showing, even of a pair whose lease lapsed
-        return self._lease(Lease(pair_id, left, right, annotator, now, until))
+        return self._lease(Lease(pair_id, left, right, annotator, now, until), now)
 
-    def _lease(self, lease: Lease) -> Lease:
-        self._leases[lease.pair_id] = self._held[lease.annotator] = lease
+    def _lease(self, lease: Lease, now: dt.datetime) -> Lease:
+        """Hand ``lease`` out; another annotator's unexpired lease on the pair (which only an undone
+        pair, shown again to its annotator, can meet) stays the one that keeps the pair from others."""
+        self._held[lease.annotator] = lease
+        if not self._leased_to_another(self._position[lease.pair_id], lease.annotator, now):
+            self._leases[lease.pair_id] = lease
         return lease
 
     def _labellers_at(self, position: int) -> set[str] | tuple[()]:

@@ -1,5 +1,6 @@
 """The store round-trips segments, pairs and labels through a real SQLite file."""
 
+import datetime as dt
 import signal
 import sqlite3
 import subprocess
@@ -176,3 +177,87 @@ def test_next_pair_finds_pairs_another_process_stored(tmp_path, clock):
     assert server.next_pair("bob", now=clock.now).pair_id == second
     server.close()
     trainer.close()
+
+
+OLD_SCHEMA = """
+CREATE TABLE segments (id INTEGER NOT NULL, env VARCHAR(32) NOT NULL, episode INTEGER NOT NULL,
+    start_step INTEGER NOT NULL, num_steps INTEGER NOT NULL, task_return FLOAT NOT NULL, payload BLOB NOT NULL,
+    created_at DATETIME NOT NULL, PRIMARY KEY (id));
+CREATE TABLE pairs (id INTEGER NOT NULL, segment_1_id INTEGER NOT NULL, segment_2_id INTEGER NOT NULL,
+    created_at DATETIME NOT NULL, PRIMARY KEY (id), FOREIGN KEY(segment_1_id) REFERENCES segments (id),
+    FOREIGN KEY(segment_2_id) REFERENCES segments (id));
+CREATE TABLE labels (id INTEGER NOT NULL, pair_id INTEGER NOT NULL, annotator VARCHAR(128) NOT NULL,
+    preference VARCHAR(8) NOT NULL, p_left FLOAT, shown_at DATETIME, answered_at DATETIME NOT NULL, PRIMARY KEY (id),
+    CONSTRAINT one_label_per_annotator UNIQUE (pair_id, annotator),
+    CONSTRAINT known_preference CHECK (preference IN ('left', 'right', 'equal', 'skip')),
+    FOREIGN KEY(pair_id) REFERENCES pairs (id));
+CREATE INDEX ix_labels_pair_id ON labels (pair_id);
+"""
+"""The store's tables as the code before undo made them (SQLAlchemy's DDL of that commit)."""
+
+
+def test_a_store_made_before_undo_is_upgraded_in_place(tmp_path):
+    """Its labels keep their ids and values; the table then allows undo and a second answer."""
+    rng = np.random.default_rng(7)
+    segment = build_segment(rng)
+    with closing(sqlite3.connect(tmp_path / "dipper.db")) as connection, connection:
+        connection.executescript(OLD_SCHEMA)
+        for segment_id in (1, 2):
+            connection.execute("INSERT INTO segments VALUES (?, 'maze', 0, 0, 3, 0.5, ?, '2026-01-01 11:00:00')",
+                               (segment_id, segment.arrays_to_bytes()))
+        connection.execute("INSERT INTO pairs VALUES (1, 1, 2, '2026-01-01 11:00:00')")
+        connection.execute("INSERT INTO labels VALUES (4, 1, 'ann', 'left', 1.0, '2026-01-01 11:59:00.000000', "
+                           "'2026-01-01 12:00:00.000000')")
+        connection.execute("INSERT INTO labels VALUES (9, 1, 'bob', 'skip', NULL, NULL, '2026-01-01 12:00:05.000000')")
+    stores = [Store.for_run(tmp_path), Store.for_run(tmp_path)]  # the trainer and the server open it at once
+    store = stores[0]
+    records = store.label_records()
+    assert [(r.id, r.annotator, r.preference, r.p_left, r.shown_at and r.shown_at.isoformat(), r.retracted_at)
+            for r in records] == [(4, "ann", "left", 1.0, "2026-01-01T11:59:00+00:00", None),
+                                  (9, "bob", "skip", None, None, None)]
+    with closing(sqlite3.connect(tmp_path / "dipper.db")) as connection:
+        tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        indexes = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
+        columns = [row[1] for row in connection.execute("PRAGMA table_info(labels)")]
+    assert tables == {"segments", "pairs", "labels"}  # the old copy is gone
+    assert {"ix_labels_pair_id", "one_label_per_annotator", "retracted_labels"} <= indexes
+    assert columns[-1] == "retracted_at"
+    undone = store.retract_label(4, "ann", now=records[0].answered_at)
+    assert undone.retracted_at == records[0].answered_at
+    again = store.add_label(1, "ann", "right")
+    assert again == 10  # ids go on after the old ones
+    with pytest.raises(DuplicateLabelError):
+        store.add_label(1, "ann", "equal")
+    assert [(r.id, r.preference) for r in stores[1].label_records(include_retracted=True)] == [
+        (4, "left"), (9, "skip"), (10, "right")]
+    assert stores[1].retracted_label_ids() == {4}
+    for each in stores:
+        each.close()
+    reopened = Store.for_run(tmp_path)  # a store the current code made opens as it is
+    assert [r.id for r in reopened.label_records()] == [9, 10]
+    reopened.close()
+
+
+def test_retract_label_refuses_and_changes_nothing(tmp_path):
+    from db import AlreadyRetractedError, NotYourLabelError, UndoTooLateError, UnknownLabelError
+
+    rng = np.random.default_rng(8)
+    store = Store.for_run(tmp_path)
+    a, b = store.add_segments([build_segment(rng), build_segment(rng)])
+    (pair,) = store.add_pairs([(a, b)])
+    label_id = store.add_label(pair, "ann", "left")
+    (record,) = store.label_records()
+    with pytest.raises(UnknownLabelError):
+        store.retract_label(label_id + 1, "ann")
+    with pytest.raises(NotYourLabelError):
+        store.retract_label(label_id, "bob")
+    late = record.answered_at + dt.timedelta(seconds=61)
+    with pytest.raises(UndoTooLateError) as too_late:
+        store.retract_label(label_id, "ann", now=late, within_seconds=60)
+    assert too_late.value.label == record
+    assert store.label_records() == [record] and store.retracted_label_ids() == set()
+    store.retract_label(label_id, "ann", now=record.answered_at, within_seconds=60)
+    with pytest.raises(AlreadyRetractedError):
+        store.retract_label(label_id, "ann", now=record.answered_at, within_seconds=60)
+    assert store.counts()["labels"] == 0 and store.retracted_label_ids() == {label_id}
+    store.close()
