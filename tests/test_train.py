@@ -227,3 +227,50 @@ def test_oracle_proposes_shortest_path_waypoints_and_learns_nothing_above(tmp_pa
     with pytest.raises(Exception, match="--env maze"):
         TrainConfig(algo="oracle", env="push").validate()
     trainer.store.close()
+
+
+@pytest.mark.parametrize("holdout_share", [0.0, 1.0])
+def test_an_undone_label_leaves_the_dpo_data_at_the_next_poll(tmp_path, holdout_share, monkeypatch):
+    """The web app undoes a label in the store; the trainer's next poll (every 0.5 s) drops it from
+    the training pairs or the held-out ones, and the annotator's new answer on the pair comes in."""
+    import dataclasses
+
+    import trainer.train as train_module
+
+    config = dataclasses.replace(tiny("dipper", tmp_path), teacher="none", holdout_share=holdout_share)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    trainer.train_episode()  # 3 pairs in the store, no labels
+    data, other = (trainer.preferences, trainer.held_out) if holdout_share == 0 else (trainer.held_out, trainer.preferences)
+    web = Store.for_run(tmp_path)
+    first, second = (web.next_pair(name).pair_id for name in ("alice", "bob"))
+    kept = web.add_label(first, "alice", "left")
+    undone = web.add_label(second, "bob", "right")
+    clock = [1000.0]
+    monkeypatch.setattr(train_module.time, "monotonic", lambda: clock[0])
+    trainer.poll_labels()
+    assert data.label_ids == [kept, undone] and data.preference == [1.0, 0.0] and len(other) == 0
+    segments_of_undone = set(web.pair(second))
+    assert segments_of_undone <= data.segment_ids
+
+    web.retract_label(undone, "bob")
+    clock[0] += 0.1
+    trainer.poll_labels()  # too soon after the last poll: still there
+    assert data.label_ids == [kept, undone]
+    clock[0] += train_module.LABEL_POLL_SECONDS
+    trainer.poll_labels()
+    assert data.label_ids == [kept] and data.preference == [1.0] and len(data.obs) == len(data.subgoals) == 1
+    assert data.segment_ids == set(web.pair(first))  # the undone pair's segments left with it
+    np.testing.assert_array_equal(data.subgoals[0][0], trainer.store.segment(web.pair(first)[0]).subgoals)
+
+    assert web.next_pair("bob").pair_id == second  # shown to bob again; he answers again
+    relabelled = web.add_label(second, "bob", "equal")
+    clock[0] += train_module.LABEL_POLL_SECONDS
+    trainer.poll_labels()
+    assert data.label_ids == [kept, relabelled] and data.preference == [1.0, 0.5]
+    # a trainer started afresh on the store reads the same data
+    again = Trainer(config, Store.for_run(tmp_path))
+    again.ingest_labels()
+    fresh = again.preferences if holdout_share == 0 else again.held_out
+    assert fresh.label_ids == [kept, relabelled] and again.retracted_label_ids == {undone}
+    for store in (web, again.store, trainer.store):
+        store.close()
