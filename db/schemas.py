@@ -70,3 +70,24 @@ class Segment:
             fields = {name: arrays[name] for name in cls._ARRAYS}
             fields.update({name: arrays[name] for name in cls._OPTIONAL if name in arrays.files})
         return cls(env=env, episode=episode, start_step=start_step, id=id, **fields)
+
+
+@dataclasses.dataclass(frozen=True)
+class SharedStart:
+    """What two segments have in common where they begin: what a judge of their clips must be told."""
+
+    scene: bool  # the same per-episode scene: the maze's walls (true on tasks that have no context)
+    start: bool  # the same state s_0 and achieved goal when the segment begins
+    goal: bool  # the same desired goal g*
+
+
+def shared_start(first: Segment, second: Segment, atol: float = 1e-6) -> SharedStart:
+    """Compare two segments' beginnings (a same-start twin's first segments share all three)."""
+    def same(a: np.ndarray, b: np.ndarray) -> bool:
+        return a.shape == b.shape and bool(np.allclose(a, b, atol=atol, rtol=0.0))
+
+    return SharedStart(
+        scene=same(first.context, second.context),
+        start=same(first.higher_obs[0], second.higher_obs[0]) and same(first.achieved[0, 0], second.achieved[0, 0]),
+        goal=same(first.desired_goal, second.desired_goal),
+    )

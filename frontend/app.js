@@ -1,10 +1,14 @@
-// The labelling page: show a pair of clips in sync, send the annotator's answer, load the next pair.
-// Talks to the API only: GET /api/pairs/next, POST /api/labels, GET /api/stats, /api/annotators/stats,
-// /api/legend, the server-sent events of /api/events, and /api/viewer for the 3-D view's link.
+// The labelling page: show a pair of clips in sync, send the annotator's answer once both clips have
+// played through, load the next pair; undo the last answer. Talks to the API only: GET /api/pairs/next,
+// GET /api/pairs/{id} (the task, and whether both clips start alike), POST /api/labels,
+// DELETE /api/labels/{id}, GET /api/stats, /api/annotators/stats, /api/legend, the server-sent events
+// of /api/events, and /api/viewer for the 3-D view's link. `?researcher=1` also shows the trainer's figures.
 "use strict";
 
 const NAME_KEY = "dipper.annotator";
 const SPEED_KEY = "dipper.speed";
+const HELP_KEY = "dipper.help-seen"; // the instructions open by themselves until closed once
+const RESEARCHER = new URLSearchParams(window.location.search).get("researcher") === "1";
 const WAIT_RETRY_MS = 5000; // while no pair is ready: ask again this often (and on every SSE event)
 const LOOP_JUMP_S = 0.25; // currentTime falling by more than this between two timeupdates = the clip looped
 
@@ -14,8 +18,13 @@ const videos = { left: $("video-left"), right: $("video-right") };
 const state = {
   annotator: null,
   pair: null, // the NextPairOut being shown
-  loading: false, // a GET /api/pairs/next is in flight
+  loading: null, // the GET /api/pairs/next in flight (a promise), or null
   sending: false, // a POST /api/labels is in flight
+  answerable: false, // a pair is shown and no request is in flight
+  played: { left: false, right: false }, // which clips of the pair shown have played through once
+  watched: new Set(), // pair ids whose clips both played through here (shown again after an undo)
+  lastAnswer: null, // {label_id, pair, preference} of the last answer, until undone
+  undoing: false, // a DELETE /api/labels/{id} is in flight
   waiting: false, // the API said 204: no pair ready for us
   waitTimer: null,
   sessionLabels: 0,
@@ -101,7 +110,16 @@ function onCanPlay() {
     if (state.clipError) showError("");
     state.clipError = false;
     playBoth();
+    updateControls();
   }
+}
+
+const sideOf = (video) => (video === videos.left ? "left" : "right");
+
+function markPlayed(...sides) {
+  for (const side of sides) state.played[side] = true;
+  if (state.played.left && state.played.right && state.pair) state.watched.add(state.pair.pair_id);
+  updateControls();
 }
 
 function onTimeUpdate(event) {
@@ -110,9 +128,15 @@ function onTimeUpdate(event) {
   const last = state.lastTime.get(video) ?? 0;
   state.lastTime.set(video, video.currentTime);
   if (video.currentTime + LOOP_JUMP_S < last) {
-    // This clip looped. The longer clip (or either, when equally long) sets the pace: restart the
-    // other so both start again together; a shorter clip loops on its own until then.
-    if (!(video.duration + 0.05 < other.duration)) restart(other);
+    // This clip looped, so it has played through. The longer clip (or either, when equally long)
+    // sets the pace: restart the other, which has played through too, so both start again together;
+    // a shorter clip loops on its own until then.
+    if (!(video.duration + 0.05 < other.duration)) {
+      restart(other);
+      markPlayed(sideOf(video), sideOf(other));
+    } else {
+      markPlayed(sideOf(video));
+    }
   }
 }
 
@@ -137,6 +161,7 @@ async function onVideoError(event) {
     showError(`the ${side} clip cannot be played by this browser (it should be H.264 mp4)`);
   }
   state.clipError = true;
+  updateControls(); // a clip that cannot play can still be skipped
   if (retrySeconds) {
     setTimeout(() => { if (video.getAttribute("src") === src) video.load(); }, retrySeconds * 1000);
   }
@@ -167,10 +192,71 @@ function replay() {
 $("replay").addEventListener("click", replay);
 
 // ---- pairs and answers ----------------------------------------------------------------------
+function canAnswer(preference) {
+  // An answer waits until both clips have played through once; "skip" also when a clip cannot play.
+  if (!state.answerable || !state.pair || state.undoing) return false;
+  const watched = state.played.left && state.played.right;
+  return watched || (preference === "skip" && state.clipError);
+}
+
+const PLAYED_TEXT = { false: "playing…", true: "played ✓" };
+
+function updateControls() {
+  for (const button of document.querySelectorAll(".answer")) button.disabled = !canAnswer(button.dataset.preference);
+  $("replay").disabled = !state.answerable;
+  $("open-3d").classList.toggle("disabled", !state.answerable);
+  $("undo").disabled = !state.lastAnswer || state.undoing || state.sending;
+  const watch = $("watch");
+  if (!state.pair) {
+    watch.textContent = "";
+  } else if (state.played.left && state.played.right) {
+    watch.textContent = "Both clips have played: which made better progress?";
+  } else {
+    watch.textContent = `Watch both clips through once to answer (left ${PLAYED_TEXT[state.played.left]}, ` +
+      `right ${PLAYED_TEXT[state.played.right]}).`;
+  }
+  watch.classList.toggle("ready", state.played.left && state.played.right);
+}
+
 function setAnswering(enabled) {
-  for (const button of document.querySelectorAll(".answer")) button.disabled = !enabled;
-  $("replay").disabled = !enabled;
-  $("open-3d").classList.toggle("disabled", !enabled);
+  state.answerable = enabled;
+  updateControls();
+}
+
+// What "better" means on each task (the scripted teacher's measure, in words), for the instructions.
+const TASK_TEXT = {
+  maze: "the ball ends nearer the red goal than it started, counting the way around the walls " +
+    "(a place behind a wall is farther than it looks).",
+  push: "the block is pushed nearer the red goal.",
+  pick_and_place: "the block is brought nearer the red goal; picking it up off the table counts as progress.",
+  kitchen: "the hand reaches the microwave's handle and the door opens further.",
+};
+const SCENE_WORD = { maze: "maze" };
+
+function describePairContext(info) {
+  // Say plainly whether the two clips begin alike (same-start pairs do), or which of it differs.
+  const scene = SCENE_WORD[info.env] || "scene";
+  const box = $("pair-context");
+  if (info.same_scene && info.same_start && info.same_goal) {
+    box.textContent = `Both clips start from the same ${scene}, the same start and the same goal: ` +
+      "only what the learner chose differs.";
+    box.classList.remove("warn");
+  } else {
+    const differ = [!info.same_scene && scene, !info.same_start && "start", !info.same_goal && "goal"].filter(Boolean);
+    box.textContent = `The two clips have a different ${differ.join(", ")}: judge each by its own progress ` +
+      "toward its own goal.";
+    box.classList.add("warn");
+  }
+  box.hidden = false;
+  if (TASK_TEXT[info.env]) $("help-task").textContent = TASK_TEXT[info.env];
+}
+
+async function loadPairContext(pair) {
+  $("pair-context").hidden = true;
+  try {
+    const response = await fetch(`/api/pairs/${pair.pair_id}`);
+    if (response.ok && state.pair === pair) describePairContext(await response.json());
+  } catch (_) { /* the clips still show; the sentence is missing */ }
 }
 
 function showPair(pair) {
@@ -181,6 +267,9 @@ function showPair(pair) {
   $("waiting").hidden = true;
   $("left-caption").textContent = `segment ${pair.left.segment_id}`;
   $("right-caption").textContent = `segment ${pair.right.segment_id}`;
+  const watched = state.watched.has(pair.pair_id); // seen through before an undo: no need to wait again
+  state.played = { left: watched, right: watched };
+  loadPairContext(pair);
   for (const [side, video] of Object.entries(videos)) {
     video.pause();
     state.lastTime.set(video, 0);
@@ -203,6 +292,7 @@ function showWaiting() {
   }
   $("left-caption").textContent = "";
   $("right-caption").textContent = "";
+  $("pair-context").hidden = true;
   $("pair").classList.add("waiting-state");
   $("pair").setAttribute("aria-busy", "false");
   $("waiting").hidden = false;
@@ -211,9 +301,13 @@ function showWaiting() {
   state.waitTimer = setTimeout(loadNext, WAIT_RETRY_MS);
 }
 
-async function loadNext() {
-  if (!state.annotator || state.loading) return;
-  state.loading = true;
+function loadNext() {
+  if (!state.annotator) return Promise.resolve();
+  if (!state.loading) state.loading = fetchNext().finally(() => { state.loading = null; });
+  return state.loading;
+}
+
+async function fetchNext() {
   clearTimeout(state.waitTimer);
   setAnswering(false);
   $("pair").setAttribute("aria-busy", "true");
@@ -232,15 +326,13 @@ async function loadNext() {
   } catch (err) {
     showError(`cannot reach the server (${err.message}); retrying every ${WAIT_RETRY_MS / 1000} s`);
     showWaiting();
-  } finally {
-    state.loading = false;
   }
 }
 
 const ANSWER_TEXT = { left: "left is better", right: "right is better", equal: "equally good", skip: "skipped" };
 
 async function answer(preference) {
-  if (!state.pair || state.sending || state.loading) return;
+  if (!canAnswer(preference) || state.sending || state.loading) return;
   state.sending = true;
   setAnswering(false);
   const pair = state.pair;
@@ -251,10 +343,11 @@ async function answer(preference) {
       body: JSON.stringify({ pair_id: pair.pair_id, annotator: state.annotator, preference }),
     });
     if (response.status === 201) {
+      state.lastAnswer = { label_id: (await response.json()).label_id, pair, preference };
       state.sessionLabels += 1;
       $("count-session").textContent = String(state.sessionLabels);
       showError("");
-      notice(`Saved pair ${pair.pair_id}: ${ANSWER_TEXT[preference]}.`);
+      notice(`Saved pair ${pair.pair_id}: ${ANSWER_TEXT[preference]}. Press u to undo.`);
       refreshAnnotatorTotal();
       refreshStats();
       await loadNext();
@@ -268,12 +361,50 @@ async function answer(preference) {
     setAnswering(true);
   } finally {
     state.sending = false;
+    updateControls();
   }
 }
 
 for (const button of document.querySelectorAll(".answer")) {
   button.addEventListener("click", () => answer(button.dataset.preference));
 }
+
+async function undo() {
+  // Take the last answer back (DELETE /api/labels/{id}); the server then gives that pair back first.
+  const last = state.lastAnswer;
+  if (!last) {
+    notice("Nothing to undo: no answer given since this page opened (or it was undone).");
+    return;
+  }
+  if (state.undoing || state.sending) return;
+  state.undoing = true;
+  updateControls();
+  try {
+    await state.loading; // a next pair being fetched would otherwise land after the undone one
+    const response = await fetch(
+      `/api/labels/${last.label_id}?annotator=${encodeURIComponent(state.annotator)}`, { method: "DELETE" });
+    if (response.status === 204) {
+      state.lastAnswer = null;
+      state.sessionLabels = Math.max(0, state.sessionLabels - 1);
+      $("count-session").textContent = String(state.sessionLabels);
+      showError("");
+      notice(`Undone: your answer on pair ${last.pair.pair_id} (${ANSWER_TEXT[last.preference]}). Answer it again.`);
+      refreshAnnotatorTotal();
+      refreshStats();
+      state.undoing = false;
+      await loadNext();
+    } else {
+      showError(await apiError(response));
+      if ([403, 404, 409].includes(response.status)) state.lastAnswer = null; // it cannot be undone
+    }
+  } catch (err) {
+    showError(`the undo was not sent: cannot reach the server (${err.message}); try again`);
+  } finally {
+    state.undoing = false;
+    updateControls();
+  }
+}
+$("undo").addEventListener("click", undo);
 
 const KEYS = {
   ArrowLeft: "left", "1": "left",
@@ -283,12 +414,25 @@ const KEYS = {
 };
 
 document.addEventListener("keydown", (event) => {
-  if (event.ctrlKey || event.metaKey || event.altKey || event.repeat) return;
+  if (event.repeat) return;
   const target = event.target;
   if (target instanceof HTMLElement && (target.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName))) {
     if (!(target instanceof HTMLInputElement && target.type === "radio")) return; // typing a name
   }
-  if (event.key === "r" || event.key === "R") {
+  const undoKeys = (event.ctrlKey || event.metaKey) && !event.shiftKey && !event.altKey && (event.key === "z" || event.key === "Z");
+  if (undoKeys) {
+    event.preventDefault();
+    undo();
+    return;
+  }
+  if (event.ctrlKey || event.metaKey || event.altKey) return;
+  if (event.key === "u" || event.key === "U") {
+    event.preventDefault();
+    undo();
+  } else if (event.key === "?") {
+    event.preventDefault();
+    toggleHelp(!$("help").open);
+  } else if (event.key === "r" || event.key === "R") {
     event.preventDefault();
     replay();
   } else if (event.key in KEYS) {
@@ -387,8 +531,20 @@ $("open-3d").addEventListener("click", (event) => {
   }).catch((err) => showError(`cannot reach the 3-D view: ${err.message}`));
 });
 
+// ---- instructions ---------------------------------------------------------------------------
+function toggleHelp(open) {
+  $("help").open = open;
+}
+
+$("help").addEventListener("toggle", () => {
+  if (!$("help").open) localStorage.setItem(HELP_KEY, "1");
+});
+$("help-close").addEventListener("click", () => toggleHelp(false));
+
 // ---- start ----------------------------------------------------------------------------------
 function start() {
+  for (const figure of document.querySelectorAll(".researcher")) figure.hidden = !RESEARCHER;
+  toggleHelp(!localStorage.getItem(HELP_KEY));
   setAnswering(false);
   setSpeed(Number(localStorage.getItem(SPEED_KEY)) || 1);
   loadLegend();

@@ -104,12 +104,26 @@ def live_run(tmp_path) -> Iterator[LiveRun]:
         assert app.state.internal_errors == 0, "a request reached the last-resort 500 handler"
 
 
-def label_rows(db_file: Path) -> list[tuple]:
+def label_rows(db_file: Path, columns: str = "pair_id, annotator, preference") -> list[tuple]:
     connection = sqlite3.connect(db_file)
     try:
-        return connection.execute("SELECT pair_id, annotator, preference FROM labels ORDER BY id").fetchall()
+        return connection.execute(f"SELECT {columns} FROM labels ORDER BY id").fetchall()
     finally:
         connection.close()
+
+
+def wait_for_rows(db_file: Path, count: int, columns: str = "pair_id, annotator, preference",
+                  timeout: float = 10.0) -> list[tuple]:
+    deadline = time.monotonic() + timeout
+    while len(rows := label_rows(db_file, columns)) < count and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return rows
+
+
+def wait_until_answerable(page, timeout_ms: int = 20_000) -> None:
+    """Both clips have played through once: the answers are enabled."""
+    page.wait_for_function("() => [...document.querySelectorAll('.answer')].every(b => !b.disabled)",
+                           timeout=timeout_ms)
 
 
 # ---- server-sent events -------------------------------------------------------------------------
@@ -221,6 +235,7 @@ def test_labelling_page_plays_both_clips_and_stores_the_arrow_key_answer(live_ru
         if os.environ.get("DIPPER_SCREENSHOT"):
             page.screenshot(path=os.environ["DIPPER_SCREENSHOT"])
 
+        wait_until_answerable(page)
         page.keyboard.press("ArrowRight")
         deadline = time.monotonic() + 10
         while not label_rows(live_run.db_file) and time.monotonic() < deadline:
@@ -260,3 +275,164 @@ def test_page_asks_for_a_name_and_shows_the_apis_error_for_a_missing_clip(live_r
             time.sleep(0.05)
         assert label_rows(live_run.db_file) == [(live_run.pair_id, "bea", "skip")]
         page.wait_for_selector("#waiting", state="visible", timeout=10_000)
+
+
+# ---- waiting for playback, undo, what the annotator is told, a phone's width ------------------
+
+ANSWERS_DISABLED = "() => [...document.querySelectorAll('.answer')].map(b => b.disabled)"
+PLAYING = "() => [...document.querySelectorAll('video')].every(v => v.readyState >= 3 && !v.paused)"
+
+
+def open_page(page, url: str) -> list[str]:
+    """Load the page and wait for both clips to play; returns the list page errors go to."""
+    problems: list[str] = []
+    page.on("pageerror", lambda error: problems.append(f"page error: {error}"))
+    page.on("console", lambda message: problems.append(message.text) if message.type == "error" else None)
+    page.goto(url)
+    page.wait_for_function(PLAYING, timeout=20_000)
+    return problems
+
+
+def test_answers_wait_until_both_clips_have_played_through(live_run):
+    with chromium_page() as page:
+        problems = open_page(page, f"{live_run.url}/?annotator=tester")
+        started = time.monotonic()
+        assert page.evaluate(ANSWERS_DISABLED) == [True, True, True, True]
+        assert "Watch both clips through once" in page.text_content("#watch")
+        for key in ("ArrowLeft", "1", "ArrowRight", "ArrowDown", "s"):
+            page.keyboard.press(key)
+        page.locator(".answer").first.click(force=True)  # a click on a disabled button does nothing
+        time.sleep(0.5)
+        assert label_rows(live_run.db_file) == []
+        duration = page.evaluate("Math.max(...[...document.querySelectorAll('video')].map(v => v.duration))")
+        assert 1.5 < duration < 2.5  # the clips are 24 frames at 12 fps
+        wait_until_answerable(page)
+        assert time.monotonic() - started >= duration - 0.5  # not before a clip's length has gone by
+        assert page.text_content("#watch").startswith("Both clips have played")
+        page.keyboard.press("1")
+        assert wait_for_rows(live_run.db_file, 1) == [(live_run.pair_id, "tester", "left")]
+        assert problems == []
+
+
+def test_u_undoes_the_last_answer_and_shows_that_pair_again(live_run):
+    columns = "id, pair_id, annotator, preference, retracted_at"
+    with chromium_page() as page:
+        problems = open_page(page, f"{live_run.url}/?annotator=tester")
+        assert page.locator("#undo").is_disabled()  # nothing to undo yet
+        wait_until_answerable(page)
+        page.keyboard.press("ArrowRight")
+        ((first_id, pair_id, _, preference, retracted),) = wait_for_rows(live_run.db_file, 1, columns)
+        assert (pair_id, preference, retracted) == (live_run.pair_id, "right", None)
+        page.wait_for_selector("#waiting", state="visible", timeout=10_000)  # the only pair is answered
+        page.wait_for_function("() => document.getElementById('count-session').textContent === '1'")
+        assert not page.locator("#undo").is_disabled()
+
+        page.keyboard.press("u")
+        page.wait_for_selector("#waiting", state="hidden", timeout=10_000)
+        page.wait_for_function(PLAYING, timeout=20_000)
+        assert page.text_content("#left-caption") == f"segment {live_run.segment_ids[0]}"  # the same pair, again
+        assert page.text_content("#right-caption") == f"segment {live_run.segment_ids[1]}"
+        ((row_id, _, _, _, retracted),) = label_rows(live_run.db_file, columns)
+        assert row_id == first_id and retracted is not None  # kept, as a retraction
+        assert "Undone" in page.text_content("#notice")
+        page.wait_for_function("() => document.getElementById('count-session').textContent === '0'")
+        page.wait_for_function("() => document.getElementById('count-total').textContent === '0'")
+        with httpx.Client(base_url=live_run.url) as client:
+            assert client.get("/api/stats").json()["labels"] == 0
+
+        # both clips were watched already: the corrected answer may go at once
+        assert page.evaluate(ANSWERS_DISABLED) == [False, False, False, False]
+        page.keyboard.press("ArrowLeft")
+        rows = wait_for_rows(live_run.db_file, 2, columns)
+        assert [(r[1], r[2], r[3], r[4] is None) for r in rows] == [
+            (live_run.pair_id, "tester", "right", False), (live_run.pair_id, "tester", "left", True)]
+        page.wait_for_selector("#waiting", state="visible", timeout=10_000)
+
+        page.keyboard.press("Control+z")  # Ctrl+Z undoes too
+        page.wait_for_selector("#waiting", state="hidden", timeout=10_000)
+        assert page.text_content("#left-caption") == f"segment {live_run.segment_ids[0]}"
+        assert [r[4] is None for r in label_rows(live_run.db_file, columns)] == [False, False]
+        page.keyboard.press("u")  # one answer is undone at a time: nothing left to undo
+        page.wait_for_function("() => document.getElementById('notice').textContent.startsWith('Nothing to undo')")
+        assert page.is_hidden("#error")
+        assert problems == []
+
+
+def add_twin_pair(live_run) -> int:
+    """A pair of two rollouts from the same reset (what --pairing same-start makes), with its clips."""
+    store = Store.for_run(live_run.run_dir)
+    try:
+        first = store.segment(live_run.segment_ids[0])
+        twin = dataclasses.replace(first, id=None, subgoals=first.subgoals + 0.1)
+        ids = store.add_segments([dataclasses.replace(first, id=None), twin])
+        (pair_id,) = store.add_pairs([tuple(ids)])
+    finally:
+        store.close()
+    for seed, segment_id in enumerate(ids, start=5):
+        write_clip(live_run.run_dir / "clips" / f"{segment_id}.mp4", seed)
+    return pair_id
+
+
+def test_the_page_says_whether_the_clips_start_alike_and_keeps_researcher_figures_aside(live_run):
+    twin_pair = add_twin_pair(live_run)
+    with chromium_page() as page:
+        problems = open_page(page, f"{live_run.url}/?annotator=tester")
+        # first visit: the instructions are open, say what "better" means here and list the keys
+        assert page.locator("#help").evaluate("d => d.open") is True
+        help_text = page.inner_text("#help")
+        assert "nearer the red goal" in help_text and "around the walls" in help_text  # the maze's measure
+        for key in ("←", "→", "↓", "u", "Ctrl", "?"):
+            assert key in help_text
+        # the fixture's pair: two unrelated segments, and the page warns so
+        page.wait_for_selector("#pair-context", state="visible")
+        assert page.text_content("#pair-context") == ("The two clips have a different maze, start, goal: judge each by "
+                                                      "its own progress toward its own goal.")
+        # no researcher figures in front of the annotator
+        visible = page.inner_text("body").lower()  # (the figures' names are in capitals on screen)
+        assert "pairs waiting" in visible
+        for word in ("env steps", "dpo updates", "success rate"):
+            assert word not in visible
+        assert not page.is_visible("#stat-env-steps")
+        page.click("#help-close")
+        assert page.locator("#help").evaluate("d => d.open") is False
+        wait_until_answerable(page)
+        page.keyboard.press("s")
+        page.wait_for_function(f"() => document.getElementById('pair-context').textContent.startsWith('Both')",
+                               timeout=20_000)
+        assert page.text_content("#pair-context") == ("Both clips start from the same maze, the same start and the same "
+                                                      "goal: only what the learner chose differs.")
+        assert label_rows(live_run.db_file) == [(live_run.pair_id, "tester", "skip")]
+        page.keyboard.press("?")
+        assert page.locator("#help").evaluate("d => d.open") is True
+        page.keyboard.press("?")
+        assert page.locator("#help").evaluate("d => d.open") is False
+        page.reload()  # closed once: it stays closed on the next visit
+        page.wait_for_function(PLAYING, timeout=20_000)
+        assert page.locator("#help").evaluate("d => d.open") is False
+
+        page.goto(f"{live_run.url}/?annotator=tester&researcher=1")  # the researcher's view keeps them
+        page.wait_for_function("() => document.getElementById('stat-env-steps').textContent !== '–'")
+        for word in ("env steps", "dpo updates", "success rate"):
+            assert word in page.inner_text(".counts").lower()
+        assert page.is_visible("#stat-dpo-updates")
+        assert problems == []
+    assert twin_pair != live_run.pair_id
+
+
+@pytest.mark.parametrize("viewport", [(375, 667), (390, 844)])
+def test_every_button_fits_a_phones_width(live_run, viewport):
+    with chromium_page(viewport) as page:
+        problems = open_page(page, f"{live_run.url}/?annotator=tester")
+        width = viewport[0]
+        assert page.evaluate("document.documentElement.scrollWidth") <= width  # no horizontal scrolling
+        for selector in (".answer", "#undo", "#replay", ".speed", "#help summary"):
+            for box in [element.bounding_box() for element in page.locator(selector).all()]:
+                assert box is not None and box["width"] > 0
+                assert 0 <= box["x"] and box["x"] + box["width"] <= width, (selector, box)
+        assert page.locator(".answer").count() == 4
+        clips = [page.locator(f"#video-{side}").bounding_box() for side in ("left", "right")]
+        assert all(0 <= clip["x"] and clip["x"] + clip["width"] <= width and clip["width"] > 100 for clip in clips)
+        wait_until_answerable(page)
+        page.click(".answer[data-preference='equal']")
+        assert wait_for_rows(live_run.db_file, 1) == [(live_run.pair_id, "tester", "equal")]
+        assert problems == []

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from db import Store
+from db import SharedStart, Store, shared_start
 from trainer.config import TrainConfig
 from trainer.sac import SACConfig
 from trainer.train import Trainer
@@ -98,6 +98,7 @@ def test_same_start_pairs_share_maze_start_and_goal_and_differ_in_subgoals(tmp_p
         np.testing.assert_array_equal(first.desired_goal, second.desired_goal)
         np.testing.assert_allclose(first.achieved[0, 0], second.achieved[0, 0], atol=1e-6)  # the same start
         assert not np.allclose(first.subgoals, second.subgoals)  # two draws of π_U
+        assert shared_start(first, second) == SharedStart(scene=True, start=True, goal=True)  # what the page says
         assert first.behaviour_logp.shape == (first.num_steps,) and np.all(np.isfinite(first.behaviour_logp))
         resets.add((first.context.tobytes(), first.desired_goal.tobytes()))
     assert len(resets) == 2  # each twin has a reset of its own
@@ -247,6 +248,7 @@ def test_an_undone_label_leaves_the_dpo_data_at_the_next_poll(tmp_path, holdout_
     undone = web.add_label(second, "bob", "right")
     clock = [1000.0]
     monkeypatch.setattr(train_module.time, "monotonic", lambda: clock[0])
+    trainer._polled_at = clock[0] - train_module.LABEL_POLL_SECONDS  # the last poll was one period ago
     trainer.poll_labels()
     assert data.label_ids == [kept, undone] and data.preference == [1.0, 0.0] and len(other) == 0
     segments_of_undone = set(web.pair(second))

@@ -40,6 +40,18 @@ class NextPairOut(BaseModel):
     leased_until: dt.datetime = Field(description="other annotators do not get this pair before then (UTC)")
 
 
+class PairOut(BaseModel):
+    """What the page tells the annotator about a pair besides its clips."""
+
+    pair_id: int
+    env: str = Field(description="the task: maze, push, pick_and_place or kitchen")
+    left: ClipRef = Field(description="segment 1 of the pair")
+    right: ClipRef = Field(description="segment 2 of the pair")
+    same_scene: bool = Field(description="both clips show the same scene (on the maze: the same walls)")
+    same_start: bool = Field(description="both clips start from the same state")
+    same_goal: bool = Field(description="both clips have the same desired goal")
+
+
 class LabelIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",

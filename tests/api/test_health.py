@@ -18,7 +18,7 @@ def test_openapi_documents_every_endpoint(client):
     spec = client.get("/openapi.json").json()
     assert spec["info"]["title"] == "dipper labelling API" and spec["info"]["version"]
     assert set(spec["paths"]) == {
-        "/api/health", "/api/pairs/next", "/api/labels", "/api/labels/{label_id}", "/api/labels/export",
+        "/api/health", "/api/pairs/next", "/api/pairs/{pair_id}", "/api/labels", "/api/labels/{label_id}", "/api/labels/export",
         "/api/segments/{segment_id}", "/api/clips/{clip_name}", "/api/stats",
         "/api/annotators/stats", "/api/legend", "/api/events", "/api/viewer", "/api/viewer/pairs/{pair_id}",
     }

@@ -152,3 +152,29 @@ def test_concurrent_annotators_never_share_a_pair(tmp_path, seed, clock):
         thread.join(30)
     store.close()
     assert sorted(results.values()) == pair_ids
+
+
+def test_a_pair_says_whether_its_clips_start_alike(client, store, make_segment):
+    import dataclasses
+
+    import numpy as np
+
+    first = make_segment()
+    twin = dataclasses.replace(first, id=None, subgoals=first.subgoals + 0.1)  # same reset, other subgoals
+    elsewhere = make_segment()  # another maze, start and goal
+    later = dataclasses.replace(twin, higher_obs=twin.higher_obs + 1.0, achieved=twin.achieved + 1.0)
+    a, b, c, d = store.add_segments([first, twin, elsewhere, later])
+    same, different, moved = store.add_pairs([(a, b), (a, c), (a, d)])
+    body = client.get(f"/api/pairs/{same}").json()
+    assert body == {"pair_id": same, "env": "maze",
+                    "left": {"segment_id": a, "clip_url": f"/api/clips/{a}.mp4"},
+                    "right": {"segment_id": b, "clip_url": f"/api/clips/{b}.mp4"},
+                    "same_scene": True, "same_start": True, "same_goal": True}
+    body = client.get(f"/api/pairs/{different}").json()
+    assert (body["same_scene"], body["same_start"], body["same_goal"]) == (False, False, False)
+    assert not np.array_equal(first.context, elsewhere.context)
+    body = client.get(f"/api/pairs/{moved}").json()
+    assert (body["same_scene"], body["same_start"], body["same_goal"]) == (True, False, True)
+    missing = client.get("/api/pairs/999")
+    assert missing.status_code == 404 and "pair 999 does not exist" in missing.json()["detail"]
+    assert client.get("/api/pairs/0").status_code == 422

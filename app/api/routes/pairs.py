@@ -1,11 +1,13 @@
-"""GET /api/pairs/next: the next pair of segments for an annotator to compare."""
+"""GET /api/pairs/next: the next pair of segments for an annotator to compare; GET /api/pairs/{pair_id}:
+what the page says about a pair (its task, and whether both clips start alike)."""
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from app.api.deps import NowDep, SettingsDep, StoreDep
-from app.api.schemas import AnnotatorName, ClipRef, ErrorOut, NextPairOut
+from app.api.schemas import MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
+from db import shared_start
 
 router = APIRouter(prefix="/api/pairs", tags=["pairs"])
 
@@ -49,3 +51,25 @@ async def next_pair(
         shown_at=lease.shown_at,
         leased_until=lease.leased_until,
     )
+
+
+@router.get(
+    "/{pair_id}",
+    summary="A pair's task and what its two clips share",
+    responses={status.HTTP_404_NOT_FOUND: {"model": ErrorOut, "description": "no such pair"}},
+)
+def get_pair(
+    pair_id: Annotated[int, Path(ge=1, le=MAX_ID, description="a pair_id from GET /api/pairs/next")],
+    store: StoreDep,
+) -> PairOut:
+    """The pair's task and whether its two segments begin in the same scene (maze walls), from the
+    same state and with the same desired goal: with `--pairing same-start` the first segments of a
+    twin share all three, and the page says so; otherwise it warns which differ."""
+    segments = store.pair(pair_id)
+    first, second = (store.segment(i) for i in segments) if segments is not None else (None, None)
+    if first is None or second is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"pair {pair_id} does not exist; use a pair_id from GET /api/pairs/next")
+    shared = shared_start(first, second)
+    return PairOut(pair_id=pair_id, env=first.env, left=clip_ref(first.id), right=clip_ref(second.id),
+                   same_scene=shared.scene, same_start=shared.start, same_goal=shared.goal)
