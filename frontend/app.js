@@ -243,8 +243,8 @@ function describePairContext(info) {
     box.classList.remove("warn");
   } else {
     const differ = [!info.same_scene && scene, !info.same_start && "start", !info.same_goal && "goal"].filter(Boolean);
-    box.textContent = `The two clips have a different ${differ.join(", ")}: judge each by its own progress ` +
-      "toward its own goal.";
+    const listed = differ.length > 1 ? `${differ.slice(0, -1).join(", ")} and ${differ[differ.length - 1]}` : differ[0];
+    box.textContent = `The two clips have a different ${listed}: judge each by its own progress toward its own goal.`;
     box.classList.add("warn");
   }
   box.hidden = false;

@@ -385,7 +385,7 @@ def test_the_page_says_whether_the_clips_start_alike_and_keeps_researcher_figure
             assert key in help_text
         # the fixture's pair: two unrelated segments, and the page warns so
         page.wait_for_selector("#pair-context", state="visible")
-        assert page.text_content("#pair-context") == ("The two clips have a different maze, start, goal: judge each by "
+        assert page.text_content("#pair-context") == ("The two clips have a different maze, start and goal: judge each by "
                                                       "its own progress toward its own goal.")
         # no researcher figures in front of the annotator
         visible = page.inner_text("body").lower()  # (the figures' names are in capitals on screen)

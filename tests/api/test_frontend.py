@@ -24,6 +24,7 @@ def test_page_shows_every_shortcut(client):
     for preference, keys in {"left": "ArrowLeft 1", "right": "ArrowRight 2", "equal": "ArrowDown =", "skip": "s"}.items():
         assert f'data-preference="{preference}" aria-keyshortcuts="{keys}"' in html
     assert 'aria-keyshortcuts="r"' in html
+    assert 'id="undo" aria-keyshortcuts="u Control+Z"' in html
 
 
 def test_legend_serves_the_renderers_colours(client):
