@@ -21,7 +21,7 @@ from collections.abc import Iterable, Sequence
 from concurrent.futures import Future
 from pathlib import Path
 
-from sqlalchemy import bindparam, create_engine, event, exists, func, select, update
+from sqlalchemy import bindparam, create_engine, event, exists, func, inspect, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import sessionmaker
 from sqlalchemy.schema import CreateIndex, CreateTable
@@ -37,9 +37,9 @@ READ_EVERY_SECONDS = 0.05  # how stale next_pair may be about pairs and labels o
 
 _PAIRS_AFTER = (select(PAIRS.c.id, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
                 .where(PAIRS.c.id > bindparam("after")).order_by(PAIRS.c.id))
-_LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
-                 .where(LABELS.c.id > bindparam("after"), LABELS.c.retracted_at.is_(None)).order_by(LABELS.c.id))
 _STANDING = LABELS.c.retracted_at.is_(None)  # a label that was not undone
+_LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
+                 .where(LABELS.c.id > bindparam("after"), _STANDING).order_by(LABELS.c.id))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,9 +124,8 @@ def _upgrade_labels_table(engine: Engine) -> None:
     with the SQL that upgrades them.
     """
     with engine.connect() as connection:
-        if not engine.dialect.has_table(connection, "labels"):
-            return
-        if "retracted_at" in {column["name"] for column in engine.dialect.get_columns(connection, "labels")}:
+        tables = inspect(connection)
+        if not tables.has_table("labels") or "retracted_at" in {c["name"] for c in tables.get_columns("labels")}:
             return
     if engine.dialect.name != "sqlite":
         raise StoreSchemaError(
@@ -283,7 +282,7 @@ class Store:
     def retract_label(
         self, label_id: int, annotator: str, now: dt.datetime | None = None, within_seconds: float = 600.0
     ) -> LabelRecord:
-        """Undo ``annotator``'s label ``label_id`` given at most ``within_seconds`` before ``now``.
+        """Undo ``annotator``'s label ``label_id`` given at most ``within_seconds`` before ``now`` (0: never).
 
         Nothing is deleted: the row keeps its answer and gets ``retracted_at = now``. From then on it
         is left out of every count and read (the trainer drops it from its DPO data at its next
@@ -299,7 +298,7 @@ class Store:
             raise NotYourLabelError(f"label {label_id} was given by another annotator", label)
         if label.retracted_at is not None:
             raise AlreadyRetractedError(f"label {label_id} was undone at {label.retracted_at.isoformat()}", label)
-        if (now - label.answered_at).total_seconds() > within_seconds:
+        if within_seconds <= 0 or (now - label.answered_at).total_seconds() > within_seconds:
             raise UndoTooLateError(f"label {label_id} was given more than {within_seconds:g} s ago", label)
         with self.engine.begin() as connection:
             undone = connection.execute(update(LABELS).where(LABELS.c.id == label_id, _STANDING)

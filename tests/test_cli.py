@@ -129,3 +129,9 @@ def test_serve_refuses_a_busy_port_and_a_foreign_run_folder(trained_run, tmp_pat
     result = dipper("serve", "--run-dir", str(trained_run), "--port", "0")
     assert result.returncode == 2 and "made by another config" in result.stderr
     assert folder_digest(trained_run) == before
+
+
+def test_serve_refuses_a_negative_undo_window(tmp_path):
+    result = dipper("serve", "--run-dir", str(tmp_path / "fresh"), "--port", "0", "--undo-seconds", "-1")
+    assert result.returncode == 2
+    assert "--undo-seconds" in result.stderr and "got -1" in result.stderr and "Traceback" not in result.stderr

@@ -157,8 +157,9 @@ def test_past_the_window_is_409_and_the_label_stays(client, seed, clock, tmp_pat
     assert client.get("/api/stats").json()["labels"] == 1
 
 
-@pytest.mark.parametrize("undo_seconds, wait, code", [(30, 29, 204), (30, 31, 409), (0, 0, 204), (0, 0.5, 409)])
-def test_the_window_is_the_settings(tmp_path, clock, seed, undo_seconds, wait, code):
+@pytest.mark.parametrize("undo_seconds, wait, code, words", [
+    (30, 29, 204, None), (30, 30.5, 409, "undo window of 30 s"), (0, 0, 409, "undo is off on this server")])
+def test_the_window_is_the_settings(tmp_path, clock, seed, undo_seconds, wait, code, words):
     import dataclasses
 
     from fastapi.testclient import TestClient
@@ -172,7 +173,10 @@ def test_the_window_is_the_settings(tmp_path, clock, seed, undo_seconds, wait, c
         _, (pair_id,) = seed(1)
         label_id = answer(client, pair_id)
         clock.advance(wait)
-        assert undo(client, label_id).status_code == code
+        response = undo(client, label_id)
+        assert response.status_code == code
+        if words:
+            assert words in response.json()["detail"]
 
 
 @pytest.mark.parametrize("path, params, code, words", [

@@ -99,6 +99,10 @@ def undo_label(
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             f"{exc}; there is nothing left to undo. Answer the pair again with POST /api/labels") from None
     except UndoTooLateError as exc:
+        if settings.undo_seconds <= 0:
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                "undo is off on this server (--undo-seconds 0), so the label stays; start "
+                                "`dipper serve` with --undo-seconds N (or DIPPER_UNDO_SECONDS) to allow it") from None
         raise HTTPException(
             status.HTTP_409_CONFLICT,
             f"label {label_id} was given at {exc.label.answered_at.isoformat()}, more than the undo window of "
