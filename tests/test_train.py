@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from db import Store
+from db import SharedStart, Store, shared_start
 from trainer.config import TrainConfig
 from trainer.sac import SACConfig
 from trainer.train import Trainer
@@ -98,6 +98,7 @@ def test_same_start_pairs_share_maze_start_and_goal_and_differ_in_subgoals(tmp_p
         np.testing.assert_array_equal(first.desired_goal, second.desired_goal)
         np.testing.assert_allclose(first.achieved[0, 0], second.achieved[0, 0], atol=1e-6)  # the same start
         assert not np.allclose(first.subgoals, second.subgoals)  # two draws of π_U
+        assert shared_start(first, second) == SharedStart(scene=True, start=True, goal=True)  # what the page says
         assert first.behaviour_logp.shape == (first.num_steps,) and np.all(np.isfinite(first.behaviour_logp))
         resets.add((first.context.tobytes(), first.desired_goal.tobytes()))
     assert len(resets) == 2  # each twin has a reset of its own
@@ -276,3 +277,51 @@ def test_branch_pairing_refuses_longer_segments():
         with pytest.raises(Exception, match="branches-per-episode"):
             TrainConfig(pairing="branch", branches_per_episode=bad).validate()
     assert TrainConfig(pairing="branch").segment_steps() == 1
+
+
+@pytest.mark.parametrize("holdout_share", [0.0, 1.0])
+def test_an_undone_label_leaves_the_dpo_data_at_the_next_poll(tmp_path, holdout_share, monkeypatch):
+    """The web app undoes a label in the store; the trainer's next poll (every 0.5 s) drops it from
+    the training pairs or the held-out ones, and the annotator's new answer on the pair comes in."""
+    import dataclasses
+
+    import trainer.train as train_module
+
+    config = dataclasses.replace(tiny("dipper", tmp_path), teacher="none", holdout_share=holdout_share)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    trainer.train_episode()  # 3 pairs in the store, no labels
+    data, other = (trainer.preferences, trainer.held_out) if holdout_share == 0 else (trainer.held_out, trainer.preferences)
+    web = Store.for_run(tmp_path)
+    first, second = (web.next_pair(name).pair_id for name in ("alice", "bob"))
+    kept = web.add_label(first, "alice", "left")
+    undone = web.add_label(second, "bob", "right")
+    clock = [1000.0]
+    monkeypatch.setattr(train_module.time, "monotonic", lambda: clock[0])
+    trainer._polled_at = clock[0] - train_module.LABEL_POLL_SECONDS  # the last poll was one period ago
+    trainer.poll_labels()
+    assert data.label_ids == [kept, undone] and data.preference == [1.0, 0.0] and len(other) == 0
+    segments_of_undone = set(web.pair(second))
+    assert segments_of_undone <= data.segment_ids
+
+    web.retract_label(undone, "bob")
+    clock[0] += 0.1
+    trainer.poll_labels()  # too soon after the last poll: still there
+    assert data.label_ids == [kept, undone]
+    clock[0] += train_module.LABEL_POLL_SECONDS
+    trainer.poll_labels()
+    assert data.label_ids == [kept] and data.preference == [1.0] and len(data.obs) == len(data.subgoals) == 1
+    assert data.segment_ids == set(web.pair(first))  # the undone pair's segments left with it
+    np.testing.assert_array_equal(data.subgoals[0][0], trainer.store.segment(web.pair(first)[0]).subgoals)
+
+    assert web.next_pair("bob").pair_id == second  # shown to bob again; he answers again
+    relabelled = web.add_label(second, "bob", "equal")
+    clock[0] += train_module.LABEL_POLL_SECONDS
+    trainer.poll_labels()
+    assert data.label_ids == [kept, relabelled] and data.preference == [1.0, 0.5]
+    # a trainer started afresh on the store reads the same data
+    again = Trainer(config, Store.for_run(tmp_path))
+    again.ingest_labels()
+    fresh = again.preferences if holdout_share == 0 else again.held_out
+    assert fresh.label_ids == [kept, relabelled] and again.retracted_label_ids == {undone}
+    for store in (web, again.store, trainer.store):
+        store.close()

@@ -40,6 +40,18 @@ class NextPairOut(BaseModel):
     leased_until: dt.datetime = Field(description="other annotators do not get this pair before then (UTC)")
 
 
+class PairOut(BaseModel):
+    """What the page tells the annotator about a pair besides its clips."""
+
+    pair_id: int
+    env: str = Field(description="the task: maze, push, pick_and_place or kitchen")
+    left: ClipRef = Field(description="segment 1 of the pair")
+    right: ClipRef = Field(description="segment 2 of the pair")
+    same_scene: bool = Field(description="both clips show the same scene (on the maze: the same walls)")
+    same_start: bool = Field(description="both clips start from the same state")
+    same_goal: bool = Field(description="both clips have the same desired goal")
+
+
 class LabelIn(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
@@ -57,7 +69,7 @@ assert tuple(LabelIn.model_fields["preference"].annotation.__args__) == PREFEREN
 
 
 class LabelCreated(BaseModel):
-    label_id: int
+    label_id: int = Field(description="the stored label; DELETE /api/labels/{label_id}?annotator=NAME undoes it")
 
 
 class SegmentOut(BaseModel):
@@ -103,6 +115,8 @@ class LabelRecordOut(BaseModel):
     answered_at: dt.datetime
     segment_1_id: int = Field(description="the left segment")
     segment_2_id: int = Field(description="the right segment")
+    retracted_at: dt.datetime | None = Field(
+        default=None, description="when its annotator undid it (only with ?include_retracted=true; null: it stands)")
 
 
 class LegendMarkerOut(BaseModel):
