@@ -32,24 +32,9 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
         episodes: evaluation episodes.
         seed: seed of the held-out evaluation mazes.
     """
-    from db import Store
-    from trainer.train import CHECKPOINT, CONFIG, Trainer, load_checkpoint
+    from trainer.train import evaluate_run
 
-    folder = Path(run_dir)
-    if not (folder / CONFIG).exists() or not (folder / CHECKPOINT).exists():
-        raise ConfigError(f"{folder} has no {CONFIG} and {CHECKPOINT}; run `dipper train --run-dir {folder}` first")
-    if episodes <= 0:
-        raise ConfigError(f"--episodes must be > 0; got {episodes}")
-    state = load_checkpoint(folder / CHECKPOINT)
-    config = TrainConfig.from_dict(state["config"])
-    config.run_dir = str(folder)
-    trainer = Trainer(config, Store.for_run(folder))
-    trainer.load_state_dict(state)
-    result = trainer.evaluate(episodes, seed)
-    labels = trainer.store.counts()["labels"]
-    trainer.store.close()
-    print(json.dumps({"env": config.env, "algo": config.algo, "env_steps": trainer.env_steps,
-                      "labels": labels, "seed": seed, **result}))
+    print(json.dumps(evaluate_run(Path(run_dir), episodes, seed)))
 
 
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
@@ -246,6 +231,65 @@ def demo(env: str, out: str | None = None, seed: int = 0) -> None:
                       "success": demonstration.success}))
 
 
+def sweep(
+    extra: Annotated[tuple[str, ...], tyro.conf.Positional] = (),
+    envs: str = "maze",
+    algos: str = "dipper-feasible",
+    seeds: str = "0,1,2",
+    steps: int = 50_000,
+    out: str = "runs/sweep",
+    minutes: float = 0.0,
+    grid: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = (),
+    cpus_per_run: float = 1.0,
+    address: str | None = None,
+    final_eval_episodes: int = 100,
+    eval_seed: int = 77,
+) -> None:
+    """Train every env × algo × seed (× grid point) as its own `dipper train` run folder under --out,
+    each a Ray task, then score each by `dipper eval` into --out/results.csv.
+
+    Rerunning the same command skips finished cells and resumes the others from their checkpoints; a
+    failed cell is reported with its log's last line and the others go on (exit 1 if any failed).
+
+    Args:
+        extra: more `dipper train` flags for every cell, after -- (e.g. -- --lower.hidden 256).
+        envs: tasks joined by commas (maze, push, pick_and_place, kitchen).
+        algos: learners joined by commas (as `dipper train --algo`).
+        seeds: integer seeds joined by commas.
+        steps: env steps per cell.
+        out: the sweep's folder: a run folder per cell, results.csv, and `dipper plot`'s figures.
+        minutes: wall-clock budget per cell (0: none), as `dipper train --minutes`.
+        grid: FIELD=V1,V2,... : one cell per value of a `dipper train` field (repeatable: every combination).
+        cpus_per_run: Ray CPUs per cell (and its torch threads unless --torch-threads is given after --).
+        address: a Ray cluster to join (e.g. ray://head:10001); without it Ray starts on this machine's cores.
+        final_eval_episodes: held-out episodes of each cell's final `dipper eval`.
+        eval_seed: `dipper eval --seed` of the final score (held-out seeds, as every evaluation).
+    """
+    from trainer.sweep import SweepRequest, parse_grid, parse_seeds, run_sweep, split_list
+
+    request = SweepRequest(
+        envs=split_list(envs, "--envs", "maze,push"), algos=split_list(algos, "--algos", "dipper,hier"),
+        seeds=parse_seeds(seeds), steps=steps, minutes=minutes, grid=parse_grid(list(grid)), extra=list(extra),
+        out=Path(out), cpus_per_run=cpus_per_run, eval_episodes=final_eval_episodes, eval_seed=eval_seed,
+        address=address)
+    report = run_sweep(request)
+    print(json.dumps(report))
+    if report["failed"]:
+        raise SystemExit(1)
+
+
+def plot(sweep_dir: Annotated[str, tyro.conf.Positional]) -> None:
+    """Figures (PNG and SVG: mean and 95 % bootstrap bands over seeds) and summary.md of a sweep folder.
+
+    Args:
+        sweep_dir: the --out folder of a `dipper sweep`.
+    """
+    from trainer.report import plot_sweep
+
+    written = plot_sweep(Path(sweep_dir))
+    print(json.dumps({"written": [str(path) for path in written]}))
+
+
 def main(argv: list[str] | None = None) -> None:
     commands = {
         "train": train,
@@ -254,6 +298,8 @@ def main(argv: list[str] | None = None) -> None:
         "label": label,
         "export": export,
         "demo": demo,
+        "sweep": sweep,
+        "plot": plot,
     }
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="dipper")

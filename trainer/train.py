@@ -797,3 +797,22 @@ def train(config: TrainConfig, progress: bool = True,
     writer_file.close()
     store.close()  # the last connection folds the WAL back into dipper.db
     return trainer
+
+
+def evaluate_run(run_dir: Path, episodes: int, seed: int) -> dict:
+    """`dipper eval`: a run folder's checkpoint on ``episodes`` held-out seeds (``seed`` picks them)."""
+    folder = Path(run_dir)
+    if not (folder / CONFIG).exists() or not (folder / CHECKPOINT).exists():
+        raise ConfigError(f"{folder} has no {CONFIG} and {CHECKPOINT}; run `dipper train --run-dir {folder}` first")
+    if episodes <= 0:
+        raise ConfigError(f"--episodes must be > 0; got {episodes}")
+    state = load_checkpoint(folder / CHECKPOINT)
+    config = TrainConfig.from_dict(state["config"])
+    config.run_dir = str(folder)
+    trainer = Trainer(config, Store.for_run(folder))
+    trainer.load_state_dict(state)
+    result = trainer.evaluate(episodes, seed)
+    labels = trainer.store.counts()["labels"]
+    trainer.store.close()
+    return {"env": config.env, "algo": config.algo, "env_steps": trainer.env_steps, "labels": labels, "seed": seed,
+            **result}
