@@ -19,7 +19,7 @@ from trainer.config import ConfigError
 from trainer.sweep import MANIFEST, RESULTS
 from trainer.train import METRICS
 
-BOOTSTRAP_REPS = 5000
+BOOTSTRAP_REPS = 2000
 CURVE_POINTS = 50
 FIGURES = ("success", "subgoal_distance", "success_vs_labels")
 SUMMARY = "summary.md"
@@ -31,20 +31,18 @@ def method_of(row: dict) -> str:
 
 
 def interval_estimates(scores: np.ndarray) -> dict[str, np.ndarray]:
-    """Mean and IQM over seeds (axis 0) of ``scores`` (seeds × points), each with its 95 % bootstrap
-    interval per point: ``{"mean", "mean_low", "mean_high", "iqm", "iqm_low", "iqm_high"}``."""
-    from rliable import library, metrics
+    """The mean over seeds (axis 0) of ``scores`` (seeds × points) and its 95 % bootstrap interval at
+    each point: ``{"mean", "low", "high"}`` (rliable's stratified bootstrap, percentile method)."""
+    import warnings
 
-    points = scores.shape[1]
+    from rliable import library
 
-    def aggregate(sample: np.ndarray) -> np.ndarray:
-        return np.concatenate([sample.mean(axis=0), [metrics.aggregate_iqm(sample[:, [p]]) for p in range(points)]])
-
-    estimate, interval = library.get_interval_estimates(
-        {"m": scores}, aggregate, reps=BOOTSTRAP_REPS, random_state=np.random.RandomState(0))
-    estimate, interval = estimate["m"], interval["m"]
-    return {"mean": estimate[:points], "mean_low": interval[0, :points], "mean_high": interval[1, :points],
-            "iqm": estimate[points:], "iqm_low": interval[0, points:], "iqm_high": interval[1, points:]}
+    with warnings.catch_warnings():  # rliable hands arch a RandomState, which arch has deprecated
+        warnings.simplefilter("ignore", FutureWarning)
+        estimate, interval = library.get_interval_estimates(
+            {"m": scores}, lambda sample: sample.mean(axis=0), reps=BOOTSTRAP_REPS,
+            random_state=np.random.RandomState(0))
+    return {"mean": estimate["m"], "low": interval["m"][0], "high": interval["m"][1]}
 
 
 def read_results(folder: Path) -> list[dict]:
@@ -103,45 +101,55 @@ def plot_curves(results: list[dict], x: str, y: str, xlabel: str, ylabel: str, p
             band = interval_estimates(scores)
             line, = ax.plot(grid, band["mean"], marker="o" if len(grid) == 1 else None,
                             label=f"{method} (n={len(rows)})")
-            ax.fill_between(grid, band["mean_low"], band["mean_high"], color=line.get_color(), alpha=0.2)
+            ax.fill_between(grid, band["low"], band["high"], color=line.get_color(), alpha=0.2)
         ax.set(xlabel=xlabel, ylabel=ylabel, title=f"{env}: mean over seeds, 95 % bootstrap band")
         if y.endswith("success_rate"):
             ax.set_ylim(-0.02, 1.02)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="small")
-    fig.tight_layout()
-    for suffix in (".png", ".svg"):
-        fig.savefig(path.with_suffix(suffix), dpi=120)
-    plt.close(fig)
+    save(fig, path)
 
 
-def plot_ablation(results: list[dict], key: str, path: Path) -> None:
-    """Final success against one grid field's values (Fig. 6/7), a line per learner and other grid values."""
+def plot_ablation(results: list[dict], key: str, values: list[str], path: Path) -> None:
+    """Final success against one grid field's ``values`` (Fig. 6/7): a line per learner and other grid
+    values, each point the mean over seeds with its 95 % bootstrap interval."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    try:
+        positions = {value: float(value) for value in values}
+    except ValueError:  # words (e.g. --grid pairing=same-start,random): evenly spaced, named
+        positions = {value: float(i) for i, value in enumerate(values)}
     envs = list(dict.fromkeys(r["env"] for r in results))
     fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
     for ax, env in zip(axes[0], envs):
-        lines: dict[str, dict[float, list[float]]] = defaultdict(lambda: defaultdict(list))
+        lines: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
         for row in (r for r in results if r["env"] == env):
             point = dict(part.split("=", 1) for part in row["grid"].split(",") if part)
             rest = ",".join(f"{k}={v}" for k, v in point.items() if k != key)
-            lines[f"{row['algo']} {rest}".strip()][float(point[key])].append(float(row["success_rate"]))
+            lines[f"{row['algo']} {rest}".strip()][point[key]].append(float(row["success_rate"]))
         for label, by_value in lines.items():
-            values = sorted(by_value)
-            estimates = [interval_estimates(np.array(by_value[v])[:, None]) for v in values]
-            mean = np.array([e["mean"][0] for e in estimates])
-            errors = np.array([[m - e["mean_low"][0], e["mean_high"][0] - m] for m, e in zip(mean, estimates)]).T
-            ax.errorbar(values, mean, yerr=errors, marker="o", capsize=3, label=label)
+            shown = [value for value in values if value in by_value]
+            bands = [interval_estimates(np.array(by_value[value])[:, None]) for value in shown]
+            mean = np.array([band["mean"][0] for band in bands])
+            errors = np.array([[band["mean"][0] - band["low"][0], band["high"][0] - band["mean"][0]] for band in bands]).T
+            ax.errorbar([positions[value] for value in shown], mean, yerr=errors, marker="o", capsize=3, label=label)
+        ax.set_xticks(list(positions.values()), list(positions))
         ax.set(xlabel=key, ylabel="final success (held-out seeds)", ylim=(-0.02, 1.02),
-               title=f"{env}: {key} ablation, mean and 95 % bootstrap interval")
+               title=f"{env}: {key}, mean and 95 % bootstrap interval")
         ax.legend(fontsize="small")
+    save(fig, path)
+
+
+def save(fig, path: Path) -> None:
+    """``path`` as PNG and SVG."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     for suffix in (".png", ".svg"):
-        fig.savefig(path.with_suffix(suffix), dpi=120)
+        fig.savefig(path.parent / (path.name + suffix), dpi=120)
     plt.close(fig)
 
 
@@ -154,6 +162,8 @@ def group(rows) -> dict[str, list[dict]]:
 
 def summary_table(results: list[dict]) -> str:
     """Final success per task and method: mean, 95 % interval, IQM, seeds, ready for a README."""
+    from rliable import metrics
+
     lines = ["| env | method | seeds | success mean | 95 % bootstrap CI | IQM | per seed | env steps (mean) | "
              "labels (mean) | subgoal distance (m) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -164,7 +174,7 @@ def summary_table(results: list[dict]) -> str:
             band = interval_estimates(success[:, None])
             lines.append(
                 f"| {env} | {method} | {', '.join(r['seed'] for r in rows)} | {band['mean'][0]:.3f} | "
-                f"[{band['mean_low'][0]:.3f}, {band['mean_high'][0]:.3f}] | {band['iqm'][0]:.3f} | "
+                f"[{band['low'][0]:.3f}, {band['high'][0]:.3f}] | {metrics.aggregate_iqm(success[:, None]):.3f} | "
                 f"{', '.join(f'{s:.2f}' for s in success)} | {np.mean([float(r['env_steps']) for r in rows]):,.0f} | "
                 f"{np.mean([float(r['labels']) for r in rows]):,.0f} | "
                 f"{np.mean([float(r['subgoal_distance']) for r in rows]):.3f} |")
@@ -187,7 +197,7 @@ def plot_sweep(folder: Path) -> list[Path]:
     written += [folder / f"{name}{suffix}" for name in FIGURES for suffix in (".png", ".svg")]
     for key, values in manifest.get("grid", {}).items():
         if len(values) > 1:
-            plot_ablation(results, key, folder / f"ablation_{key}")
+            plot_ablation(results, key, values, folder / f"ablation_{key}")
             written += [folder / f"ablation_{key}{suffix}" for suffix in (".png", ".svg")]
     header = (f"Final `dipper eval` success on {results[0]['eval_episodes']} held-out seeds (eval seed "
               f"{results[0]['eval_seed']}) per cell; interval: 95 % stratified bootstrap over seeds (rliable, "

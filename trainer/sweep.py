@@ -343,20 +343,28 @@ def train_flags(config: TrainConfig) -> list[str]:
 
 
 # -- the sweep -------------------------------------------------------------------------------------
-def start_ray(address: str | None) -> None:
+def start_ray(address: str | None, tries: int = 2) -> None:
+    """Join the Ray cluster at ``address``, or start Ray on this machine's cores (retried once: on a
+    loaded machine its raylet can miss Ray's own 30 s start-up limit)."""
     import logging
 
     import ray
 
-    try:
-        if address:
-            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
-        else:  # this machine's cores; a small object store (cells return a flag, nothing bigger)
-            ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
-                     object_store_memory=100 * 2**20)
-    except (ConnectionError, ValueError, RuntimeError) as exc:
-        raise ConfigError(f"cannot start or join Ray{f' at {address}' if address else ''} ({exc}); "
-                          "check --address (e.g. ray://head:10001 or head:6379), or leave it out to run here") from None
+    for attempt in range(tries):
+        try:
+            if address:
+                ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
+            else:  # a small object store: a cell returns a flag, nothing bigger
+                ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING,
+                         object_store_memory=100 * 2**20)
+            return
+        except Exception as exc:  # noqa: BLE001 (Ray raises plain Exception for a slow start)
+            ray.shutdown()
+            if attempt + 1 == tries:
+                reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                raise ConfigError(f"cannot {'join Ray at ' + address if address else 'start Ray here'} ({reason}); "
+                                  + ("check --address (e.g. ray://head:10001 or head:6379), or leave it out to run "
+                                     "here" if address else "rerun when the machine is less loaded")) from None
 
 
 def status_steps(run_dir: Path) -> int:

@@ -1,0 +1,193 @@
+"""`dipper sweep` on a real local Ray and `dipper plot` on what it wrote, through the CLI's entry point."""
+
+import contextlib
+import csv
+import hashlib
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+SMALL = ["--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--higher-hidden", "32",
+         "--higher-layers", "1", "--eval-episodes", "2", "--log-every", "1"]
+STEPS = 450  # two maze episodes
+
+
+def sweep_args(out: Path, seeds: str = "0,1") -> list[str]:
+    return ["sweep", "--envs", "maze", "--algos", "dipper,hier", "--seeds", seeds, "--steps", str(STEPS),
+            "--out", str(out), "--final-eval-episodes", "2", "--", *SMALL]
+
+
+def run(args: list[str], capsys) -> tuple[int, str, str]:
+    """`dipper ARGS`: its exit status, standard output and standard error."""
+    try:
+        main(args)
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def results(out: Path) -> list[dict[str, str]]:
+    with (out / "results.csv").open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def tree_digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("sweep") / "maze"
+    stdout = io.StringIO()  # capsys is per test; this fixture serves the whole module
+    with contextlib.redirect_stdout(stdout):
+        main(sweep_args(out))
+    return out, json.loads(stdout.getvalue().strip().splitlines()[-1])
+
+
+def test_sweep_trains_every_cell_into_its_own_run_folder(swept):
+    out, report = swept
+    assert report == {"out": str(out), "cells": 4, "trained": 4, "skipped": 0, "failed": 0, "results": 4}
+    rows = results(out)
+    assert sorted((r["env"], r["algo"], int(r["seed"])) for r in rows) == [
+        ("maze", "dipper", 0), ("maze", "dipper", 1), ("maze", "hier", 0), ("maze", "hier", 1)]
+    folders = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert folders == sorted(r["run_dir"] for r in rows) and len(set(folders)) == 4
+    for row in rows:
+        # env__algo__seed plus the hash of the flags after --, the same for every cell
+        assert re.fullmatch(rf"maze__{row['algo']}__{row['seed']}__[0-9a-f]{{8}}", row["run_dir"])
+        assert row["overrides"] == " ".join(SMALL)
+        assert int(row["env_steps"]) == STEPS
+        assert 0.0 <= float(row["success_rate"]) <= 1.0 and int(row["eval_episodes"]) == 2
+        assert 0.0 < float(row["subgoal_distance"]) < 1.0  # metres on a 0.6 m maze
+        assert int(row["labels"]) >= 0 and float(row["wall_time_s"]) > 0
+        config = json.loads((out / row["run_dir"] / "config.json").read_text())
+        assert (config["algo"], config["seed"], config["lower"]["hidden"]) == (row["algo"], int(row["seed"]), 32)
+        with (out / row["run_dir"] / "metrics.csv").open() as handle:
+            assert [int(m["env_steps"]) for m in csv.DictReader(handle)] == [225, 450]  # the per-cell curve
+    score = json.loads((out / rows[0]["run_dir"] / "score.json").read_text())
+    assert score["success_rate"] == float(rows[0]["success_rate"]) and score["seed"] == 77  # held-out eval seed
+
+
+def test_rerun_skips_finished_cells(swept, capsys):
+    out, _ = swept
+    before = tree_digest(out)
+    code, stdout, _ = run(sweep_args(out), capsys)
+    assert code == 0
+    assert json.loads(stdout.strip().splitlines()[-1])["skipped"] == 4
+    after = tree_digest(out)
+    changed = {name for name in before if before[name] != after.get(name)}
+    assert changed <= {"sweep.json", "results.csv"}  # no checkpoint, metrics row or label was touched
+    assert len(results(out)) == 4
+
+
+def test_a_failed_cell_is_reported_and_the_others_finish(swept, capsys):
+    out, _ = swept
+    finished = tree_digest(out)
+    rows = results(out)
+    broken = out / f"maze__hier__2__{rows[0]['run_dir'].rsplit('__', 1)[1]}"  # a damaged cell of seed 2
+    broken.mkdir()
+    (broken / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    code, stdout, stderr = run(sweep_args(out, seeds="0,1,2"), capsys)
+    assert code == 1
+    report = json.loads(stdout.strip().splitlines()[-1])
+    assert (report["skipped"], report["trained"], report["failed"], report["results"]) == (4, 1, 1, 5)
+    assert f"cell {broken.name} failed: error: checkpoint" in stderr and "unreadable" in stderr
+    assert (broken / "checkpoint.pt").read_bytes() == b"not a checkpoint"
+    new = results(out)
+    assert sorted((r["algo"], int(r["seed"])) for r in new) == [
+        ("dipper", 0), ("dipper", 1), ("dipper", 2), ("hier", 0), ("hier", 1)]
+    assert int(next(r for r in new if r["seed"] == "2")["env_steps"]) == STEPS
+    now = tree_digest(out)
+    assert all(now[name] == digest for name, digest in finished.items() if name not in ("sweep.json", "results.csv"))
+
+
+def read_summary(out: Path) -> dict[str, dict]:
+    table = {}
+    for line in (out / "summary.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 10 and cells[0] == "maze":
+            low, high = (float(v) for v in cells[4].strip("[]").split(","))
+            table[cells[1]] = {"seeds": cells[2], "mean": float(cells[3]), "low": low, "high": high,
+                               "iqm": float(cells[5]), "per_seed": [float(v) for v in cells[6].split(",")]}
+    return table
+
+
+def test_plot_writes_figures_and_a_summary_that_matches_results(swept, capsys):
+    out, _ = swept
+    code, stdout, stderr = run(["plot", str(out)], capsys)
+    assert code == 0, stderr
+    for name in ("success", "subgoal_distance", "success_vs_labels"):
+        assert (out / f"{name}.png").stat().st_size > 0 and "<path" in (out / f"{name}.svg").read_text()
+    import matplotlib.image
+
+    image = matplotlib.image.imread(out / "subgoal_distance.png")[..., :3]
+    colour = (image.max(axis=2) - image.min(axis=2)) > 0.3  # lines and bands, not the grey axes and text
+    assert colour.sum() > 500
+    rows = results(out)
+    table = read_summary(out)
+    assert set(table) == {"dipper", "hier"}
+    for method, entry in table.items():
+        success = [float(r["success_rate"]) for r in sorted(rows, key=lambda r: int(r["seed"])) if r["algo"] == method]
+        assert entry["per_seed"] == pytest.approx([round(s, 2) for s in success])
+        assert entry["mean"] == pytest.approx(np.mean(success), abs=5e-4)
+        assert entry["low"] - 5e-4 <= entry["mean"] <= entry["high"] + 5e-4
+        assert min(success) - 5e-4 <= entry["low"] and entry["high"] <= max(success) + 5e-4
+        assert entry["seeds"] == ", ".join(sorted({r["seed"] for r in rows if r["algo"] == method}, key=int))
+
+
+def test_bootstrap_interval_brackets_the_mean():
+    from trainer.report import interval_estimates
+
+    band = interval_estimates(np.array([[0.1, 0.5], [0.3, 0.5], [0.8, 0.5], [0.4, 0.5]]))
+    assert band["mean"] == pytest.approx([0.4, 0.5])
+    assert band["low"][0] < 0.4 < band["high"][0] and 0.1 <= band["low"][0] and band["high"][0] <= 0.8
+    assert band["low"][1] == band["high"][1] == pytest.approx(0.5)  # every seed alike: no spread
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--envs", "moon"], "unknown env 'moon' in --envs; use names from: maze"),
+        (["--algos", "dipper,ppo"], "unknown algo 'ppo' in --algos"),
+        (["--seeds", "0,a"], "--seeds takes integers joined by commas"),
+        (["--grid", "lam"], "--grid takes FIELD=V1,V2,..."),
+        (["--grid", "lam=0,x"], "--grid lam: 'x' is not a float"),
+        (["--grid", "lamda=0,1"], "no such `dipper train` flag"),
+        (["--grid", "seed=1,2"], "use --seeds"),
+        (["--", "--lower.hiddn", "32"], "the flags after -- are not `dipper train` flags"),
+        (["--", "--run-dir", "elsewhere"], "the sweep sets run_dir itself; use --out"),
+        (["--grid", "segment-length=3,99"], "--segment-length 99 exceeds"),
+    ],
+)
+def test_bad_input_exits_2_and_changes_nothing(swept, capsys, args, message):
+    out, _ = swept
+    before = tree_digest(out.parent)
+    base = ["sweep", "--envs", "maze", "--algos", "dipper", "--seeds", "0", "--steps", "10", "--out", str(out)]
+    if "--" in args:
+        code, _, stderr = run([*base, *args], capsys)
+    else:
+        flags = dict(zip(base[1::2], base[2::2]))
+        flags.update(zip(args[::2], args[1::2]))
+        code, _, stderr = run(["sweep", *(part for item in flags.items() for part in item)], capsys)
+    assert code == 2
+    assert message in stderr and len(stderr.strip().splitlines()) == 1, stderr
+    assert tree_digest(out.parent) == before
+
+
+def test_an_out_that_is_a_file_and_a_missing_sweep_are_refused(tmp_path, capsys):
+    file = tmp_path / "notes.txt"
+    file.write_text("mine")
+    code, _, stderr = run(["sweep", "--seeds", "0", "--out", str(file)], capsys)
+    assert code == 2 and "is a file; give a folder" in stderr
+    assert file.read_text() == "mine"
+    code, _, stderr = run(["plot", str(tmp_path / "nothing")], capsys)
+    assert code == 2 and "pass the --out of a `dipper sweep`" in stderr
