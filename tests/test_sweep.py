@@ -191,3 +191,33 @@ def test_an_out_that_is_a_file_and_a_missing_sweep_are_refused(tmp_path, capsys)
     assert file.read_text() == "mine"
     code, _, stderr = run(["plot", str(tmp_path / "nothing")], capsys)
     assert code == 2 and "pass the --out of a `dipper sweep`" in stderr
+
+
+def test_grid_makes_a_cell_per_combination_with_its_values(tmp_path):
+    from trainer.sweep import SweepRequest, parse_grid, plan
+
+    request = SweepRequest(envs=["maze"], algos=["dipper", "hier"], seeds=[0, 1], steps=1000, minutes=0.0,
+                           grid=parse_grid(["lam=0,0.1", "lower.batch-size=16,32,64"]), extra=["--alpha", "0.5"],
+                           out=tmp_path / "grid", cpus_per_run=2, eval_episodes=3, eval_seed=77)
+    cells = plan(request)
+    assert len(cells) == 2 * 3 * 2 * 2 and not request.out.exists()  # planning writes nothing
+    assert len({cell.name for cell, _ in cells}) == len(cells)
+    for cell, config in cells:
+        grid = dict(cell.grid)
+        assert (config.lam, config.lower.batch_size) == (float(grid["lam"]), int(grid["lower.batch_size"]))
+        assert (config.alpha, config.torch_threads, config.steps) == (0.5, 2, 1000)
+        assert config.run_dir == str(request.out / cell.name) and cell.name.startswith(f"maze__{cell.algo}__{cell.seed}__")
+        assert cell.overrides == ["--lam", grid["lam"], "--lower.batch-size", grid["lower.batch_size"], "--alpha", "0.5"]
+    same_point = {cell.name.rsplit("__", 1)[1] for cell, _ in cells if cell.grid == cells[0][0].grid}
+    assert len(same_point) == 1  # the hash is of the overrides alone, not of env, algo or seed
+
+
+def test_wall_time_adds_up_every_resumed_run(tmp_path):
+    from trainer.sweep import training_wall_time
+
+    rows = [(225, 10.0), (450, 20.0), (675, 4.0), (900, 8.0)]  # the third row starts a resumed run at 450
+    starts = [0, 0, 450, 450]
+    lines = ["env_steps,wall_time_s,env_steps_per_s"]
+    lines += [f"{steps},{wall},{(steps - start) / wall}" for (steps, wall), start in zip(rows, starts)]
+    (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
+    assert training_wall_time(tmp_path) == pytest.approx(20.0 + 8.0)

@@ -67,8 +67,8 @@ def read_metrics(run_dir: Path) -> dict[str, np.ndarray]:
 
 
 def curve(rows: list[dict], x: str, y: str) -> tuple[np.ndarray, np.ndarray] | None:
-    """Mean and band of ``y`` against ``x`` over the seeds in ``rows``, on the x range every seed
-    covers (each seed's curve interpolated there); None when a seed has no point."""
+    """The x points and each seed's ``y`` there (seeds × points): every seed's curve interpolated
+    onto the x range all of them cover. None when a seed has no point."""
     curves = []
     for row in rows:
         xs, ys = row["curve"].get(x), row["curve"].get(y)

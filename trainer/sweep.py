@@ -277,18 +277,18 @@ def is_finished(run_dir: Path, request: SweepRequest) -> bool:
 
 
 def training_wall_time(run_dir: Path) -> float:
-    """Seconds of training over every `dipper train` run of the folder (metrics.csv's ``wall_time_s``
-    counts from each run's start, so it falls where a resumed run begins)."""
+    """Seconds of training over every `dipper train` run of the folder. metrics.csv's ``wall_time_s``
+    and ``env_steps_per_s`` count from each run's start, so env_steps − env_steps_per_s × wall_time_s
+    is the step a row's run started from: it changes where a resumed run begins."""
     from trainer.train import METRICS
 
-    total, last = 0.0, 0.0
+    last_wall: dict[int, float] = {}
     with contextlib.suppress(OSError), (run_dir / METRICS).open() as handle:
         for row in csv.DictReader(handle):
             wall = float(row["wall_time_s"])
-            if wall < last:
-                total += last
-            last = wall
-    return total + last
+            start = round(float(row["env_steps"]) - float(row["env_steps_per_s"]) * wall)
+            last_wall[start] = wall
+    return sum(last_wall.values())
 
 
 def last_line(path: Path) -> str:
@@ -343,13 +343,14 @@ def train_flags(config: TrainConfig) -> list[str]:
 
 
 # -- the sweep -------------------------------------------------------------------------------------
-def start_ray(address: str | None, tries: int = 2) -> None:
-    """Join the Ray cluster at ``address``, or start Ray on this machine's cores (retried once: on a
-    loaded machine its raylet can miss Ray's own 30 s start-up limit)."""
+def start_ray(address: str | None, tries: int = 3) -> None:
+    """Join the Ray cluster at ``address``, or start Ray on this machine's cores (retried: on a loaded
+    machine its raylet can miss Ray's 30 s start-up limit while its Python agents start)."""
     import logging
 
     import ray
 
+    os.environ.setdefault("RAY_agent_register_timeout_ms", "600000")  # the raylet's wait for its agents
     for attempt in range(tries):
         try:
             if address:
