@@ -168,9 +168,12 @@ def test_bootstrap_interval_brackets_the_mean():
         (["--grid", "segment-length=3,99"], "--segment-length 99 exceeds"),
     ],
 )
-def test_bad_input_exits_2_and_changes_nothing(swept, capsys, args, message):
-    out, _ = swept
-    before = tree_digest(out.parent)
+def test_bad_input_exits_2_and_changes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "sweep"
+    (out / "maze__dipper__0").mkdir(parents=True)  # what an earlier sweep left
+    (out / "maze__dipper__0" / "score.json").write_text('{"success_rate": 0.5}')
+    (out / "results.csv").write_text("env,algo\nmaze,dipper\n")
+    before = tree_digest(tmp_path)
     base = ["sweep", "--envs", "maze", "--algos", "dipper", "--seeds", "0", "--steps", "10", "--out", str(out)]
     if "--" in args:
         code, _, stderr = run([*base, *args], capsys)
@@ -180,7 +183,7 @@ def test_bad_input_exits_2_and_changes_nothing(swept, capsys, args, message):
         code, _, stderr = run(["sweep", *(part for item in flags.items() for part in item)], capsys)
     assert code == 2
     assert message in stderr and len(stderr.strip().splitlines()) == 1, stderr
-    assert tree_digest(out.parent) == before
+    assert tree_digest(tmp_path) == before
 
 
 def test_an_out_that_is_a_file_and_a_missing_sweep_are_refused(tmp_path, capsys):
