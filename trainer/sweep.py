@@ -413,6 +413,7 @@ def run_sweep(request: SweepRequest) -> dict:
                     finished = ray.get(ref)
                 except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                     finished = False
+                    (request.out / cell.name).mkdir(exist_ok=True)
                     with (request.out / cell.name / LOG).open("a") as log:
                         log.write(f"the cell's Ray worker died: {type(exc).__name__}: {str(exc).splitlines()[0]}\n")
                 if not finished:
