@@ -45,7 +45,20 @@ def tree_digest(folder: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def swept(tmp_path_factory) -> tuple[Path, dict]:
+def local_ray():
+    """One local Ray for the module's sweeps (a sweep uses a Ray already started and leaves it running):
+    on a loaded 2-core machine a second start can miss Ray's 30 s raylet limit."""
+    import ray
+
+    from trainer.sweep import start_ray
+
+    start_ray(None)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def swept(tmp_path_factory, local_ray) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("sweep") / "maze"
     stdout = io.StringIO()  # capsys is per test; this fixture serves the whole module
     with contextlib.redirect_stdout(stdout):
