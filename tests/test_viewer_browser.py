@@ -32,7 +32,9 @@ CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swi
 def canvas_pixels(page) -> np.ndarray:
     from PIL import Image
 
-    return np.asarray(Image.open(io.BytesIO(page.locator("canvas").first.screenshot())).convert("RGB")).astype(int)
+    # software WebGL (SwiftShader's Vulkan in Chromium 156) takes seconds a frame on 2 cores
+    shot = page.locator("canvas").first.screenshot(timeout=90_000)
+    return np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(int)
 
 
 def marker_pixels(image: np.ndarray) -> tuple[int, int]:
@@ -69,7 +71,7 @@ def test_the_view_renders_the_scene_in_chromium(tmp_path):
         with sync_playwright() as playwright:
             browser = playwright.chromium.launch(executable_path=chromium, headless=True, args=CHROMIUM_ARGS)
             try:
-                pages = [browser.new_page(viewport={"width": 1000, "height": 700}) for _ in range(2)]
+                pages = [browser.new_page(viewport={"width": 640, "height": 480}) for _ in range(2)]
                 for page in pages:
                     page.goto(view.url(), wait_until="load")
                 images = []
