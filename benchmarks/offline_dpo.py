@@ -1,0 +1,205 @@
+"""How many labels, and what regularisation, does π_U need? DPO fitted offline on stored labels,
+scored with a frozen primitive.
+
+A full training run couples everything (the primitive keeps learning, labels arrive as π_U moves),
+so one variant costs 3 × 8 minutes of a core per comparison. This script separates the higher level:
+
+1. pool the labelled branch pairs of finished runs (``--pool``; each run's store and segments, every
+   label but "skip"), and keep whole runs apart as the test set (``--test``: their segments are in
+   no training pair and come from other seeds' mazes);
+2. for each primitive (``--primitives``: finished run folders whose lower level, V_L^k and
+   higher-level normaliser are used, frozen) and each fit spec, fit a fresh π_U (as initialised by
+   ``dipper train``: it proposes the goal) by ``Trainer.dpo_step`` — eq. 15 with the run's reference,
+   KL anchor and λ — on N labels drawn from the pool;
+3. report the test pairs' implied accuracy (sign of α Σ Δlog π_U against the strict labels, as
+   ``Trainer.held_out_accuracy``) and the success of π_U's mean subgoals with that primitive on
+   ``--episodes`` held-out mazes, beside the untrained π_U (goal-only) and the shortest-path oracle.
+
+A fit spec is ``key=value`` pairs joined by commas: ``n`` labels (0: the untrained π_U), ``spl`` DPO
+steps per label, ``hidden``/``layers`` of π_U, ``wd`` (AdamW weight decay), ``kl`` (--dpo-kl), ``lr``,
+``lam`` (λ as it enters the logit; 0: dipper-no-v), ``ref`` (behaviour or none), ``alpha`` (α of
+eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π_U). ``oracle`` alone is
+the shortest-path waypoints; ``greedy=M`` (with ``widen``) is what the labels ask for, fitted perfectly:
+at each higher-level step it tries π_U's mean and M − 1 draws with log σ + widen for k steps each
+(the physics state put back after each, as a branch) and keeps the subgoal the scripted teacher's
+measure rates best.
+
+    python benchmarks/offline_dpo.py --pool e2/maze__dipper_pairing_branch__0 ... --test e3/... \
+        --primitives e2/maze__goal-only__0 e2/maze__goal-only__1 --fits n=0 n=500 n=2000 oracle
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from db import Store  # noqa: E402
+from trainer.config import TrainConfig  # noqa: E402
+from trainer.higher import SubgoalPolicy  # noqa: E402
+from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
+
+DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
+            "ref": "behaviour",
+            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01}
+
+
+def parse_fit(spec: str) -> dict:
+    if spec == "oracle":
+        return {"oracle": True}
+    fit = dict(DEFAULTS)
+    for item in filter(None, spec.split(",")):
+        key, _, value = item.partition("=")
+        if key not in DEFAULTS:
+            raise SystemExit(f"unknown fit key {key!r} in {spec!r}; use {', '.join(DEFAULTS)} (or the word oracle)")
+        fit[key] = value if key == "ref" else type(DEFAULTS[key])(float(value))
+    return fit
+
+
+def load_trainer(folder: Path) -> Trainer:
+    state = load_checkpoint(folder / CHECKPOINT)
+    config = TrainConfig.from_dict(state["config"])
+    config.run_dir = str(folder)
+    trainer = Trainer(config, Store.for_run(folder))
+    trainer.load_state_dict(state)
+    return trainer
+
+
+def every_label(folder: Path) -> PreferenceDataset:
+    """All of a run's labelled pairs (its training and held-out ones), in label order."""
+    trainer = load_trainer(folder)
+    pool = PreferenceDataset()
+    for data in (trainer.preferences, trainer.held_out):
+        extend(pool, data, range(len(data)))
+    trainer.store.close()
+    return pool
+
+
+def extend(target: PreferenceDataset, source: PreferenceDataset, idx) -> None:
+    for name in ("obs", "goal", "achieved", "subgoals", "reference", "preference", "label_ids"):
+        getattr(target, name).extend(getattr(source, name)[i] for i in idx)
+
+
+def fresh_policy(trainer: Trainer, fit: dict, seed: int) -> None:
+    """π_U as ``dipper train`` initialises it, with the fit's size, optimiser and DPO settings."""
+    torch.manual_seed(seed)
+    config = trainer.config
+    trainer.config = dataclasses.replace(config, dpo_kl=fit["kl"], dpo_reference=fit["ref"], algo="dipper",
+                                         alpha=fit["alpha"], dpo_anchor_tau=fit["tau"])
+    trainer.policy = SubgoalPolicy(trainer.policy.net[0].in_features, trainer.subgoal_low, trainer.subgoal_high,
+                                   fit["hidden"], fit["layers"], init_log_std=config.higher_init_log_std)
+    trainer.policy_optimizer = torch.optim.AdamW(trainer.policy.parameters(), lr=fit["lr"], weight_decay=fit["wd"])
+    trainer.anchor_policy = copy.deepcopy(trainer.policy).requires_grad_(False) if fit["kl"] > 0 else None
+    trainer.lam = fit["lam"]  # dipper: signed_lam() is +lam, so lam here is λ as it enters the logit
+
+
+def greedy_proposals(trainer: Trainer, candidates: int, widen: float):
+    """``Trainer.propose_subgoal`` that picks, among π_U's mean and ``candidates`` − 1 wider draws,
+    the subgoal whose k-step chase by the (deterministic) primitive makes the most progress."""
+    propose = trainer.propose_subgoal
+
+    def best(obs: dict, explore: bool, env=None, widen_: float = 0.0):
+        env = env or trainer.env
+        saved = env.unwrapped.get_replay_state()
+        options = [propose(obs, False, env=env)] + [propose(obs, True, env=env, widen=widen)
+                                                   for _ in range(candidates - 1)]
+        scores = []
+        for subgoal, _, _ in options:
+            _, _, trace = trainer.chase(env, obs, subgoal, explore=False, raw=True)
+            achieved = np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32)
+            scores.append(float(trainer.task.progress(env, achieved[None])[0]))
+            env.unwrapped.set_replay_state(obs["observation"][trainer.state_dim:], obs["desired_goal"], saved)
+        return options[int(np.argmax(scores))]
+
+    return best
+
+
+def mean_offsets(trainer: Trainer, data: PreferenceDataset) -> dict[str, float]:
+    """How far π_U's mean subgoal is from the goal g* at the test pairs' states (m): over all of them,
+    and where the gripper is already within 5 cm of g* (there any offset costs the success)."""
+    batch = data.batch(np.arange(len(data)))
+    with torch.no_grad():
+        f = trainer.dpo_forward(batch)
+        mean = trainer.policy.sample(f["inputs"], f["anchor"], deterministic=True)[:, 0, 0]  # (B, G)
+    goal, achieved = torch.as_tensor(batch[1][:, 0]), torch.as_tensor(batch[2][:, 0, 0])
+    offset = (mean - goal)[:, :2].norm(dim=-1)
+    near = (achieved - goal)[:, :2].norm(dim=-1) < 0.05
+    return {"mean_offset": float(offset.mean()), "mean_offset_near_goal": float(offset[near].mean()),
+            "near_goal_states": int(near.sum())}
+
+
+def accuracy(trainer: Trainer, data: PreferenceDataset) -> float:
+    held, trainer.held_out = trainer.held_out, data
+    try:
+        return trainer.held_out_accuracy()
+    finally:
+        trainer.held_out = held
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pool", nargs="+", type=Path, required=True, help="run folders whose labels train π_U")
+    parser.add_argument("--test", nargs="+", type=Path, required=True, help="run folders whose labels test it")
+    parser.add_argument("--primitives", nargs="+", type=Path, required=True, help="run folders of frozen primitives")
+    parser.add_argument("--fits", nargs="+", default=["n=0", "n=500", "oracle"])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--eval-seed", type=int, default=77)
+    parser.add_argument("--out", type=Path, default=None, help="JSON lines of the results (default: stdout only)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    fits = [parse_fit(spec) for spec in args.fits]
+
+    pool, test = PreferenceDataset(), PreferenceDataset()
+    for folders, target in ((args.pool, pool), (args.test, test)):
+        for folder in folders:
+            data = every_label(folder)
+            extend(target, data, range(len(data)))
+    print(f"pool: {len(pool)} labelled pairs from {len(args.pool)} runs; test: {len(test)} from {len(args.test)}",
+          file=sys.stderr, flush=True)
+
+    out = args.out.open("a") if args.out else None
+    for p, folder in enumerate(args.primitives):
+        trainer = load_trainer(folder)
+        base_config = trainer.config
+        for spec, fit in zip(args.fits, fits):
+            started = time.perf_counter()
+            trainer.config = base_config
+            trainer.propose_subgoal = Trainer.propose_subgoal.__get__(trainer)
+            if fit.get("oracle"):
+                trainer.config = dataclasses.replace(base_config, algo="oracle")
+                row = {"fit": spec}
+            else:
+                fresh_policy(trainer, fit, seed=p)
+                rng = np.random.default_rng(p)
+                n = min(int(fit["n"]), len(pool))
+                trainer.preferences = PreferenceDataset()
+                extend(trainer.preferences, pool, rng.choice(len(pool), size=n, replace=False))
+                trainer.rng = rng
+                steps = int(n * fit["spl"])
+                for _ in range(steps):
+                    trainer.dpo_step()
+                if fit["greedy"]:
+                    trainer.propose_subgoal = greedy_proposals(trainer, int(fit["greedy"]), fit["widen"])
+                row = {"fit": spec, "labels": n, "dpo_steps": steps, "test_accuracy": accuracy(trainer, test),
+                       "train_accuracy": accuracy(trainer, trainer.preferences) if n else float("nan"),
+                       **mean_offsets(trainer, test)}
+            row.update(primitive=folder.name, **trainer.evaluate(args.episodes, args.eval_seed),
+                       seconds=round(time.perf_counter() - started, 1))
+            print(json.dumps(row), flush=True)
+            if out:
+                out.write(json.dumps(row) + "\n")
+                out.flush()
+        trainer.store.close()
+
+
+if __name__ == "__main__":
+    main()
