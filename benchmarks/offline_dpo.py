@@ -18,7 +18,8 @@ so one variant costs 3 × 8 minutes of a core per comparison. This script separa
 A fit spec is ``key=value`` pairs joined by commas: ``n`` labels (0: the untrained π_U), ``spl`` DPO
 steps per label, ``hidden``/``layers`` of π_U, ``wd`` (AdamW weight decay), ``kl`` (--dpo-kl), ``lr``,
 ``lam`` (λ as it enters the logit; 0: dipper-no-v), ``ref`` (behaviour or none), ``alpha`` (α of
-eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π_U). ``oracle`` alone is
+eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π_U), ``eps``
+(--label-smoothing). ``oracle`` alone is
 the shortest-path waypoints; ``greedy=M`` (with ``widen``) is what the labels ask for, fitted perfectly:
 at each higher-level step it tries π_U's mean and M − 1 draws with log σ + widen for k steps each
 (the physics state put back after each, as a branch) and keeps the subgoal the scripted teacher's
@@ -50,7 +51,7 @@ from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoin
 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
-            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01}
+            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0}
 
 
 def parse_fit(spec: str) -> dict:
@@ -94,7 +95,8 @@ def fresh_policy(trainer: Trainer, fit: dict, seed: int) -> None:
     torch.manual_seed(seed)
     config = trainer.config
     trainer.config = dataclasses.replace(config, dpo_kl=fit["kl"], dpo_reference=fit["ref"], algo="dipper",
-                                         alpha=fit["alpha"], dpo_anchor_tau=fit["tau"])
+                                         alpha=fit["alpha"], dpo_anchor_tau=fit["tau"],
+                                         label_smoothing=fit["eps"])
     trainer.policy = SubgoalPolicy(trainer.policy.net[0].in_features, trainer.subgoal_low, trainer.subgoal_high,
                                    fit["hidden"], fit["layers"], init_log_std=config.higher_init_log_std)
     trainer.policy_optimizer = torch.optim.AdamW(trainer.policy.parameters(), lr=fit["lr"], weight_decay=fit["wd"])

@@ -325,3 +325,37 @@ def test_an_undone_label_leaves_the_dpo_data_at_the_next_poll(tmp_path, holdout_
     assert fresh.label_ids == [kept, relabelled] and again.retracted_label_ids == {undone}
     for store in (web, again.store, trainer.store):
         store.close()
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.2])
+def test_label_smoothing_bounds_the_logit_dpo_fits(tmp_path, eps):
+    """Conservative DPO: on a strict label repeated, eq. 15's logit (with its reference) settles
+    at log((1 − ε)/ε) under ``--label-smoothing ε``; without it, it keeps growing past that."""
+    from trainer.losses import preference_logit
+    from trainer.train import PreferenceDataset
+
+    trainer = Trainer(tiny("dipper-no-v", tmp_path, dpo_kl=0.0, label_smoothing=eps, higher_lr=3e-3),
+                      Store.for_run(tmp_path))
+    trainer.train_episode()
+    pair = next(i for i, p in enumerate(trainer.preferences.preference) if p != 0.5)
+    one = PreferenceDataset()
+    for name in ("obs", "goal", "achieved", "subgoals", "reference", "preference", "label_ids"):
+        getattr(one, name).append(getattr(trainer.preferences, name)[pair])
+    trainer.preferences = one
+    preferred = 1.0 if one.preference[0] > 0.5 else -1.0
+
+    def logit() -> float:
+        with torch.no_grad():
+            f = trainer.dpo_forward(one.batch(np.array([0])))
+            z = preference_logit(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
+                                 trainer.config.alpha, 0.0, f["reference"][:, 0], f["reference"][:, 1])
+        return preferred * float(z[0])
+
+    for _ in range(600):
+        trainer.dpo_step()
+    target = math.log(4.0)  # (1 − 0.2) / 0.2
+    if eps:
+        assert logit() == pytest.approx(target, abs=0.15)
+    else:
+        assert logit() > 2 * target
+    trainer.store.close()

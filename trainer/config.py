@@ -103,6 +103,10 @@ class TrainConfig:
     dpo_steps_per_label: float = 4.0
     """each new label lets the higher level take this many more DPO steps (at most higher_updates
     per episode), so DPO stops when labels stop instead of over-fitting the old ones; 0: no limit"""
+    label_smoothing: float = 0.0
+    """ε of conservative DPO: a strict label enters eq. 15 as P(preferred) = 1 − ε instead of 1, so
+    the logit's optimum is log((1 − ε)/ε) instead of +∞ and π_U's mean stops moving once it fits
+    (0: labels as given; "equal" stays 0.5)"""
     dpo_kl: float = 1.0
     """weight of KL(π_U ‖ π_anchor) per DPO step, π_anchor an EMA of π_U (0: off); without it DPO
     widened π_U from log σ −1.5 to +0.35 within 20 labels and eval success fell to 0 (maze pilot)"""
@@ -142,6 +146,8 @@ class TrainConfig:
         for name in ("minutes", "dpo_steps_per_label", "dpo_kl", "higher_updates", "n_batches"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
+        if not 0 <= self.label_smoothing < 0.5:
+            raise ConfigError(f"--label-smoothing must be in [0, 0.5); got {self.label_smoothing}")
         if not 0 <= self.holdout_share < 1:
             raise ConfigError(f"--holdout-share must be in [0, 1); got {self.holdout_share}")
         if not 0 < self.dpo_anchor_tau <= 1:

@@ -553,7 +553,9 @@ class Trainer:
         + α_KL · KL(π_U ‖ π_anchor) with ``--dpo-kl``), with the figures a researcher watches."""
         f = self.dpo_forward(self.preferences.sample(self.config.higher_batch_size, self.rng))
         logp, values, ref = f["logp"], f["values"], f["reference"]
-        terms = {"dpo": dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], f["preference"],
+        eps = self.config.label_smoothing  # conservative DPO: 1 → 1 − ε, 0 → ε, 0.5 stays
+        preference = eps + (1 - 2 * eps) * f["preference"]
+        terms = {"dpo": dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], preference,
                                     self.config.alpha, self.signed_lam(),
                                     *((None, None) if ref is None else (ref[:, 0], ref[:, 1])))}
         mean, log_std = self.policy.gaussian(f["inputs"], f["anchor"])
