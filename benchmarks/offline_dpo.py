@@ -23,7 +23,11 @@ eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π
 the shortest-path waypoints; ``greedy=M`` (with ``widen``) is what the labels ask for, fitted perfectly:
 at each higher-level step it tries π_U's mean and M − 1 draws with log σ + widen for k steps each
 (the physics state put back after each, as a branch) and keeps the subgoal the scripted teacher's
-measure rates best.
+measure rates best. ``bc=E`` (with ``greedy``, ``widen``) asks whether π_U could represent that
+choice at all: it rolls the greedy planner out for E episodes on training mazes and fits π_U by
+maximum likelihood to the subgoals it picked (no preferences), then scores π_U alone;
+``bc_oracle=1`` clones the shortest-path oracle's waypoints instead (clean targets: can π_U's network
+learn a routing map from that many examples at all?).
 
     python benchmarks/offline_dpo.py --pool e2/maze__dipper_pairing_branch__0 ... --test e3/... \
         --primitives e2/maze__goal-only__0 e2/maze__goal-only__1 --fits n=0 n=500 n=2000 oracle
@@ -47,11 +51,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from db import Store  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
 from trainer.higher import SubgoalPolicy  # noqa: E402
-from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
+from trainer.train import CHECKPOINT, ORACLE_CELLS, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
-            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0}
+            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0, "bc": 0, "bc_oracle": 0}
 
 
 def parse_fit(spec: str) -> dict:
@@ -109,7 +113,7 @@ def greedy_proposals(trainer: Trainer, candidates: int, widen: float):
     the subgoal whose k-step chase by the (deterministic) primitive makes the most progress."""
     propose = trainer.propose_subgoal
 
-    def best(obs: dict, explore: bool, env=None, widen_: float = 0.0):
+    def best(obs: dict, explore: bool, env=None, widen_: float = 0.0):  # noqa: ARG001
         env = env or trainer.env
         saved = env.unwrapped.get_replay_state()
         options = [propose(obs, False, env=env)] + [propose(obs, True, env=env, widen=widen)
@@ -120,9 +124,51 @@ def greedy_proposals(trainer: Trainer, candidates: int, widen: float):
             achieved = np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32)
             scores.append(float(trainer.task.progress(env, achieved[None])[0]))
             env.unwrapped.set_replay_state(obs["observation"][trainer.state_dim:], obs["desired_goal"], saved)
-        return options[int(np.argmax(scores))]
+        choice = options[int(np.argmax(scores))]
+        best.picked.append((obs, choice[0]))
+        return choice
 
+    best.picked = []
     return best
+
+
+def recorded_oracle(trainer: Trainer):
+    """``Trainer.propose_subgoal`` of ``--algo oracle``, keeping (observation, waypoint) as the greedy planner does."""
+    def oracle(obs: dict, explore: bool, env=None, widen: float = 0.0):  # noqa: ARG001
+        waypoint = (env or trainer.env).unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
+        subgoal = np.clip(waypoint, trainer.subgoal_low, trainer.subgoal_high)
+        oracle.picked.append((obs, subgoal))
+        return subgoal, np.zeros_like(subgoal), 0.0
+
+    oracle.picked = []
+    return oracle
+
+
+def behaviour_cloning(trainer: Trainer, fit: dict, seed: int) -> int:
+    """Fit π_U by maximum likelihood to the greedy planner's (or the oracle's) picks on ``fit["bc"]`` training mazes."""
+    planner = recorded_oracle(trainer) if fit["bc_oracle"] else greedy_proposals(trainer, int(fit["greedy"]), fit["widen"])
+    trainer.propose_subgoal = planner
+    env = trainer.task.make()
+    for i in range(int(fit["bc"])):
+        obs, _ = env.reset(seed=10_000 * (seed + 1) + i)  # training seeds: below EVAL_SEED_BASE
+        trainer.run_episode(env, obs, explore=False)
+    env.close()
+    trainer.propose_subgoal = Trainer.propose_subgoal.__get__(trainer)
+    obs = np.stack([o["observation"] for o, _ in planner.picked])
+    goal = np.stack([o["desired_goal"] for o, _ in planner.picked])
+    achieved = np.stack([o["achieved_goal"] for o, _ in planner.picked])
+    target = torch.as_tensor(np.stack([g for _, g in planner.picked]))
+    inputs = trainer.higher_inputs(obs, goal)
+    anchor = trainer.anchor(goal, achieved)
+    anchor = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
+    rng = np.random.default_rng(seed)
+    for _ in range(int(fit["n"] * fit["spl"]) or 2000):
+        idx = torch.as_tensor(rng.integers(0, len(target), size=trainer.config.higher_batch_size))
+        loss = -trainer.policy.log_prob(inputs[idx], target[idx], None if anchor is None else anchor[idx]).mean()
+        trainer.policy_optimizer.zero_grad()
+        loss.backward()
+        trainer.policy_optimizer.step()
+    return len(target)
 
 
 def mean_offsets(trainer: Trainer, data: PreferenceDataset) -> dict[str, float]:
@@ -186,10 +232,12 @@ def main() -> None:
                 trainer.preferences = PreferenceDataset()
                 extend(trainer.preferences, pool, rng.choice(len(pool), size=n, replace=False))
                 trainer.rng = rng
-                steps = int(n * fit["spl"])
+                steps = 0 if fit["bc"] else int(n * fit["spl"])
                 for _ in range(steps):
                     trainer.dpo_step()
-                if fit["greedy"]:
+                if fit["bc"]:
+                    n = behaviour_cloning(trainer, fit, seed=p)
+                if fit["greedy"] and not fit["bc"]:
                     trainer.propose_subgoal = greedy_proposals(trainer, int(fit["greedy"]), fit["widen"])
                 row = {"fit": spec, "labels": n, "dpo_steps": steps, "test_accuracy": accuracy(trainer, test),
                        "train_accuracy": accuracy(trainer, trainer.preferences) if n else float("nan"),
