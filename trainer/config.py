@@ -10,7 +10,13 @@ from trainer.sac import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
-ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "hier", "oracle")
+ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "oracle", "flat")
+LABEL_LEARNERS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random")
+"""The algos whose higher level π_U learns from labels (DPO, eq. 15); hier, oracle and flat learn
+nothing from them (held-out accuracy NaN, no DPO step, no branches or one-step twin exploration)."""
+PAIRLESS = ("flat",)
+"""The algos that form no preference pairs at all (no higher level a label could speak of): no
+twins, no branches, no segments, pairs or labels in the store."""
 ANCHORS = ("goal", "state", "none")
 TEACHERS = ("scripted", "none")
 CHOICES = {  # the flags that take one of a few words
@@ -35,8 +41,14 @@ class TrainConfig:
     algo: str = "dipper-feasible"
     """higher-level learner: dipper (eq. 15 as written, +λΔV), dipper-feasible (the sign eq. 9's
     π_ref ∝ exp(m V_L) implies, −λΔV), dipper-reparam (eq. 15 + a reparameterised V_L^k term),
-    dipper-no-v (λ = 0), hier (SAC on the environment reward) or oracle (maze only: a higher level
-    that proposes a point 3 cells ahead on a shortest path, to measure the primitive alone)"""
+    dipper-no-v (λ = 0), dipper-random (dipper-feasible with eq. 9's π_ref ∝ exp(m V) built on a
+    fixed random value function V_rand in place of the primitive's V_L^k: a never-trained network
+    the shape of the lower level's critic, initialised from --seed, squashed into V_L^k's range
+    [−1/(1−γ), 0] as −σ(raw)/(1−γ); Fig. 5's random reference), hier (SAC on the environment
+    reward), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
+    path, to measure the primitive alone) or flat (no higher level: single-level goal-conditioned
+    SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
+    task's demonstration and imitation term where it has one; no pairs, labels or DPO)"""
     teacher: str = "scripted"
     """who labels pairs: scripted (in-process, B-Pref models) or none (labels come from the store)"""
     steps: int = 50_000

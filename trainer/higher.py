@@ -73,3 +73,39 @@ class SubgoalPolicy(nn.Module):
         mean, log_std = self.gaussian(inputs, anchor)
         u = mean if deterministic else mean + (log_std + widen).exp() * torch.randn_like(mean)
         return self._squash(u)
+
+
+class RandomValue(nn.Module):
+    """``--algo dipper-random``'s V_rand(s, g): a fixed random function in place of the primitive's
+    value V_L^k in eq. 9's reference π_ref ∝ exp(m · V) (and so in eq. 15's λΔV term), Fig. 5's
+    DIPPER with a random reference policy.
+
+    The network has the lower level's critic's width and depth (``EnsembleMLP``, one member, its
+    ``nn.Linear``-style initialisation) on V's own inputs (s, g), is initialised from a generator
+    seeded with ``seed`` and never trained (no parameter requires grad, none is given to an
+    optimiser). Its inputs are fixed maps, not the primitive's running normalisers, so its values
+    never move while the lower level trains: s clipped to ±``clip``, g mapped from the subgoal box
+    to [−1, 1]. The output is squashed into V_L^k's range [−1/(1−γ), 0] (the sparse −1/0 reward's
+    returns): V_rand = −σ(raw) / (1 − γ). Its weights are saved in the checkpoint (``Trainer.
+    state_dict``, loaded back on resume); built again from the same seed they are the same too.
+    """
+
+    def __init__(self, obs_dim: int, goal_low: np.ndarray, goal_high: np.ndarray, hidden: int, layers: int,
+                 gamma: float, seed: int, clip: float = 5.0) -> None:
+        super().__init__()
+        from trainer.sac import EnsembleMLP
+
+        goal_low, goal_high = (torch.as_tensor(np.asarray(x, np.float32)) for x in (goal_low, goal_high))
+        self.net = EnsembleMLP(1, obs_dim + goal_low.shape[0], hidden, layers, 1,
+                               torch.Generator().manual_seed(seed)).requires_grad_(False)
+        self.register_buffer("goal_center", (goal_high + goal_low) / 2)
+        self.register_buffer("goal_half", ((goal_high - goal_low) / 2).clamp_min(1e-6))
+        self.scale = 1.0 / (1.0 - gamma)
+        self.clip = clip
+
+    @torch.no_grad()
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """V_rand for (B, obs_dim) observations and (B, G) goals: (B,) values in [−1/(1−γ), 0]."""
+        obs = torch.as_tensor(obs, dtype=torch.float32).clamp(-self.clip, self.clip)
+        goal = (torch.as_tensor(goal, dtype=torch.float32) - self.goal_center) / self.goal_half
+        return -self.scale * torch.sigmoid(self.net(obs, goal)[0, :, 0])

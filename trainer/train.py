@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from db import Segment, Store
-from trainer.config import ConfigError, TrainConfig
+from trainer.config import LABEL_LEARNERS, PAIRLESS, ConfigError, TrainConfig
 from trainer.demos import DEMO_FILE, record_demo
-from trainer.higher import SubgoalPolicy
+from trainer.higher import RandomValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, gaussian_kl, preference_logit
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
@@ -204,6 +204,13 @@ class Trainer:
             self.lam = 0.0 if config.algo == "dipper-no-v" else config.lam
             # π_anchor of the KL term: an EMA of π_U's parameters (only its copy's forward pass is used)
             self.anchor_policy = copy.deepcopy(self.policy).requires_grad_(False) if config.dpo_kl > 0 else None
+        # dipper-random: eq. 9's π_ref ∝ exp(m V) on a fixed random V_rand instead of V_L^k (``reference_values``)
+        self.random_value = RandomValue(
+            obs_dim, self.subgoal_low, self.subgoal_high, config.lower.hidden, config.lower.layers,
+            config.lower.gamma, seed=config.seed + 2,
+        ) if config.algo == "dipper-random" else None
+        self.learns_from_labels = config.algo in LABEL_LEARNERS  # hier, oracle and flat learn nothing from them
+        self.pairless = config.algo in PAIRLESS  # flat: no pairs at all, so no twins, branches or segments
         self.preferences = PreferenceDataset()
         self.held_out = PreferenceDataset()  # labelled pairs DPO never trains on (accuracy, ``held_out_accuracy``)
         self.teacher = ScriptedTeacher(config.teacher_model, seed=config.seed) if config.teacher == "scripted" else None
@@ -276,8 +283,12 @@ class Trainer:
         """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER).
         ``widen`` draws DIPPER's subgoal with log σ raised by that much (its log π_U stays π_U's own).
 
-        ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path."""
+        ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path;
+        ``--algo flat`` has no higher level: the primitive always chases g* (clipped to the box)."""
         goal = obs["desired_goal"]
+        if self.config.algo == "flat":
+            subgoal = np.clip(goal, self.subgoal_low, self.subgoal_high).astype(np.float32)
+            return subgoal, np.zeros_like(subgoal), 0.0
         if self.config.algo == "oracle":
             waypoint = (env or self.env).unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
             return np.clip(waypoint, self.subgoal_low, self.subgoal_high), np.zeros_like(waypoint), 0.0
@@ -506,9 +517,20 @@ class Trainer:
         return max(0, int(len(self.preferences) * self.config.dpo_steps_per_label) - self.dpo_updates)
 
     def signed_lam(self) -> float:
-        """λ as it enters the logit: eq. 15's +λ, or −λ for ``dipper-feasible`` (π_ref ∝ exp(m V_L),
-        eq. 9; ``trainer.losses.preference_logit`` says why the two differ)."""
-        return -self.lam if self.config.algo == "dipper-feasible" else self.lam
+        """λ as it enters the logit: eq. 15's +λ, or −λ for ``dipper-feasible`` and ``dipper-random``
+        (π_ref ∝ exp(m V), eq. 9; ``trainer.losses.preference_logit`` says why the two differ)."""
+        return -self.lam if self.config.algo in ("dipper-feasible", "dipper-random") else self.lam
+
+    def reference_values(self, flat_obs: torch.Tensor, subgoals: torch.Tensor) -> torch.Tensor:
+        """The V of eq. 9's reference π_ref ∝ exp(m V), as it enters eq. 15's λΔV term, for (N, S)
+        observations and (N, G) subgoals: the primitive's V_L^k(s, g), or for ``dipper-random`` the
+        fixed random V_rand(s, g) (``trainer.higher.RandomValue``, in the same range [−1/(1−γ), 0]
+        and with the same sign convention as ``dipper-feasible``, −λΔV). No gradient either way:
+        eq. 15 uses V as a constant weight."""
+        with torch.no_grad():
+            if self.random_value is not None:
+                return self.random_value(flat_obs, subgoals)
+            return self.lower.value(flat_obs, subgoals)
 
     def dpo_forward(self, batch: tuple[np.ndarray, ...]) -> dict[str, torch.Tensor]:
         """π_U's log-probabilities, V_L^k and the reference of a batch of labelled pairs (eq. 15's inputs)."""
@@ -520,8 +542,8 @@ class Trainer:
         anchor = None if anchor is None else torch.as_tensor(anchor)
         subgoals_t = torch.as_tensor(subgoals)
         flat_obs = torch.as_tensor(obs).reshape(-1, obs_dim)
-        with torch.no_grad():  # eq. 15: V_L^k(s_t, g_t) is a constant weight, not a gradient path
-            values = self.lower.value(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(size, 2, length)
+        # eq. 15: V_L^k(s_t, g_t) (V_rand for dipper-random) is a constant weight, not a gradient path
+        values = self.reference_values(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(size, 2, length)
         return {
             "inputs": inputs, "anchor": anchor, "flat_obs": flat_obs,
             "logp": self.policy.log_prob(inputs, subgoals_t, anchor),  # (B, 2, L)
@@ -604,7 +626,7 @@ class Trainer:
             for _ in range(self.config.higher_updates):
                 losses = self.higher_sac.update(self.higher_buffer.sample(self.config.lower.batch_size, self.rng))
             return {f"higher_{name}": value for name, value in losses.items()}
-        if len(self.preferences) == 0 or self.config.algo == "oracle":
+        if len(self.preferences) == 0 or not self.learns_from_labels:
             return {}
         steps = self.config.higher_updates
         if self.config.dpo_steps_per_label > 0:
@@ -616,7 +638,7 @@ class Trainer:
     def reset_env(self) -> dict:
         """The next training reset: with same-start pairing, each reset seed is used twice in a row
         (a twin), drawn below ``EVAL_SEED_BASE`` so training never sees an evaluation maze."""
-        if self.config.pairing != "same-start":
+        if self.config.pairing != "same-start" or self.pairless:
             return self.env.reset()[0]
         if self.twin_seed is None:
             self.twin_seed = int(self.rng.integers(EVAL_SEED_BASE))
@@ -630,13 +652,16 @@ class Trainer:
         higher-level step j (the same in both, from the twin's seed), where each draws its own
         subgoal: up to j they are the same rollout, so the pair compares two subgoals proposed in
         one state s_j, where eq. 15's log Z(s_j) cancels exactly. With branch pairing, a DIPPER
-        variant's rollout branches at ``branches_per_episode`` higher-level steps drawn at random."""
+        variant's rollout branches at ``branches_per_episode`` higher-level steps drawn at random.
+        A pairless algo (flat) rolls each reset out once, with no twin, branch or common noise."""
+        if self.pairless:
+            return self.run_episode(self.env, obs, explore=True)
         if self.config.pairing == "branch":
-            learns = self.config.algo not in ("hier", "oracle")  # the others learn nothing from labels
+            learns = self.learns_from_labels  # the others learn nothing from labels: no branches
             steps = self.rng.choice(self.higher_steps, size=self.config.branches_per_episode, replace=False)
             return self.run_episode(self.env, obs, explore=True, branch_steps=set(steps.tolist()) if learns else None)
         explore_at = None
-        if self.config.pairing == "same-start" and self.config.twin_explore == "one" and self.config.algo != "hier":
+        if self.config.pairing == "same-start" and self.config.twin_explore == "one" and self.learns_from_labels:
             explore_at = {self.twin_seed % self.higher_steps}
         if self.config.pairing != "same-start" or self.config.twin_noise != "common":
             return self.run_episode(self.env, obs, explore=True, explore_subgoals=explore_at)
@@ -646,7 +671,9 @@ class Trainer:
     def collect_pairs(self, segments: list[Segment], branches: list[Segment]) -> None:
         """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first;
         branch pairing: each branch with the episode's own step there (left and right drawn at random
-        in both); random pairing: a feedback round every feedback_every episodes."""
+        in both); random pairing: a feedback round every feedback_every episodes. Pairless algos (flat): none."""
+        if self.pairless:
+            return
         if self.config.pairing == "branch":
             own = {segment.start_step: segment for segment in segments}
             pairs = [(own[b.start_step], b) for b in branches]
@@ -684,7 +711,7 @@ class Trainer:
             sample = self.higher_buffer.sample(self.higher_steps, self.rng)
             self.higher_sac.update_normalizers(sample.obs, sample.goal)
 
-        segments, branches = self.cut_segments(episode), self.branch_segments(episode)
+        segments, branches = ([], []) if self.pairless else (self.cut_segments(episode), self.branch_segments(episode))
         self.episodes += 1
         self.collect_pairs(segments, branches)
         self.ingest_labels()
@@ -725,6 +752,8 @@ class Trainer:
             state["policy_optimizer"] = self.policy_optimizer.state_dict()
             if self.anchor_policy is not None:
                 state["anchor_policy"] = self.anchor_policy.state_dict()
+            if self.random_value is not None:
+                state["random_value"] = self.random_value.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -740,6 +769,8 @@ class Trainer:
             self.policy_optimizer.load_state_dict(state["policy_optimizer"])
             if self.anchor_policy is not None:
                 self.anchor_policy.load_state_dict(state["anchor_policy"])
+            if self.random_value is not None:  # the same V_rand the run started with
+                self.random_value.load_state_dict(state["random_value"])
         self.ingest_labels()  # every stored label, so the DPO dataset is whole again
         self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
 
@@ -795,7 +826,7 @@ class Trainer:
             **{name: self.last_dpo.get(name, float("nan")) for name in DPO_COLUMNS},
             "train_pairs": len(self.preferences),
             "held_out_pairs": len(self.held_out),
-            "held_out_accuracy": float("nan") if self.config.algo in ("hier", "oracle") else self.held_out_accuracy(),
+            "held_out_accuracy": self.held_out_accuracy() if self.learns_from_labels else float("nan"),
         }
 
 
