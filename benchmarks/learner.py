@@ -44,6 +44,10 @@ VARIANTS: dict[str, list[str]] = {
     # and the maze's shortest-path waypoints (the primitive's ceiling at the budget)
     "goal-only": ["--algo", "dipper-no-v", "--higher-updates", "0"],
     "oracle": ["--algo", "oracle"],
+    # the paper's cheap baselines: no higher level (goal-conditioned SAC + HER on g*), and DIPPER with
+    # a random reference (V_rand in place of V_L^k in eq. 9 / 15)
+    "flat": ["--algo", "flat"],
+    "dipper-random": ["--algo", "dipper-random"],
     "dipper-one": ["--twin-explore", "one"],
     "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
                "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
@@ -184,7 +188,8 @@ def plot(results: list[dict], path: Path, env: str) -> None:
         success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
         line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
         success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
-        for steps, _, acc_steps, accuracy in ([c for c in curves] if not variant.startswith("hier") else []):
+        no_labels = variant.startswith(("hier", "flat", "oracle"))  # learners without a π_U trained on labels
+        for steps, _, acc_steps, accuracy in ([c for c in curves] if not no_labels else []):
             ok = ~np.isnan(accuracy)
             accuracy_ax.plot(acc_steps[ok], accuracy[ok], color=line.get_color(), alpha=0.6)
     success_ax.set(xlabel="env steps", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),

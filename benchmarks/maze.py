@@ -24,7 +24,8 @@ import psutil
 from _common import write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
-ALGOS = ("dipper-feasible", "dipper", "dipper-reparam", "dipper-no-v", "hier")
+DEFAULT_ALGOS = ("dipper-feasible", "dipper", "dipper-reparam", "dipper-no-v", "hier")
+ALGOS = (*DEFAULT_ALGOS, "dipper-random", "flat")  # the cheap baselines only when asked for
 
 
 def train_command(args: argparse.Namespace, algo: str, run_dir: Path) -> list[str]:
@@ -91,7 +92,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=150_000, help="env steps per variant (same budget each)")
     parser.add_argument("--label-budget", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    parser.add_argument("--algos", nargs="+", default=list(DEFAULT_ALGOS), choices=ALGOS)
     parser.add_argument("--jobs", type=int, default=2, help="variants trained at once (the machine has 2 cores)")
     parser.add_argument("--torch-threads", type=int, default=1)
     parser.add_argument("--eval-every", type=int, default=100, help="episodes between the curve's eval points")

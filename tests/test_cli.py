@@ -135,3 +135,23 @@ def test_serve_refuses_a_negative_undo_window(tmp_path):
     result = dipper("serve", "--run-dir", str(tmp_path / "fresh"), "--port", "0", "--undo-seconds", "-1")
     assert result.returncode == 2
     assert "--undo-seconds" in result.stderr and "got -1" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("algo", ["flat", "dipper-random"])
+def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
+    """`dipper train --algo flat|dipper-random` then `dipper eval`: flat stores no pair or label and
+    takes no DPO step (held-out accuracy NaN); dipper-random learns from its labels like DIPPER."""
+    from dipper_cli import train_then_eval
+
+    run_dir = tmp_path / algo
+    report = train_then_eval("maze", algo, 450, run_dir, SMALL, episodes=1)
+    assert report["algo"] == algo and report["env_steps"] == 450 and 0.0 <= report["success_rate"] <= 1.0
+    row = metrics(run_dir)[-1]
+    assert int(row["sac_updates"]) == 20 and row["eval_success_rate"] not in ("", "nan")
+    with closing(sqlite3.connect(run_dir / "dipper.db")) as db:
+        pairs = db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0]
+    if algo == "flat":
+        assert pairs == 0 and int(row["labels"]) == 0 and int(row["dpo_updates"]) == 0
+        assert row["held_out_accuracy"] == "nan"
+    else:
+        assert pairs == 5 and int(row["labels"]) == 5 and int(row["dpo_updates"]) > 0

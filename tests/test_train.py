@@ -359,3 +359,72 @@ def test_label_smoothing_bounds_the_logit_dpo_fits(tmp_path, eps):
     else:
         assert logit() > 2 * target
     trainer.store.close()
+
+
+def test_flat_chases_the_desired_goal_and_forms_no_pairs(tmp_path):
+    """--algo flat: no higher level. Every subgoal is g* clipped to the box, each reset is rolled out
+    once (no twin, no branch), nothing goes to the store, no DPO step; the primitive trains by SAC
+    and a checkpoint round trip keeps its counters and networks."""
+    import time
+
+    from trainer.train import CHECKPOINT, load_checkpoint
+
+    trainer = Trainer(tiny("flat", tmp_path, pairing="same-start", segment_length=0), Store.for_run(tmp_path))
+    for _ in range(3):
+        episode = trainer.train_episode()
+        expected = np.clip(episode.desired_goal, trainer.subgoal_low, trainer.subgoal_high)
+        np.testing.assert_array_equal(episode.subgoals, np.broadcast_to(expected, episode.subgoals.shape))
+        assert episode.branches == [] and trainer.twin_seed is None  # no twin kept for a second rollout
+    assert trainer.store.counts() == {"segments": 0, "pairs": 0, "labels": 0}
+    assert len(trainer.preferences) == len(trainer.held_out) == 0 and trainer.labels_given == 0
+    assert trainer.dpo_updates == 0 and trainer.sac_updates == 3 * trainer.config.n_batches
+    assert trainer.env_steps == 3 * trainer.task.episode_steps and len(trainer.lower_buffer) == 3
+    assert math.isfinite(trainer.last_losses["lower_critic_loss"])
+    assert math.isnan(trainer.metrics_row(time.perf_counter(), 0)["held_out_accuracy"])
+
+    trainer.save(tmp_path)
+    again = Trainer(tiny("flat", tmp_path, pairing="same-start", segment_length=0), Store.for_run(tmp_path))
+    again.load_state_dict(load_checkpoint(tmp_path / CHECKPOINT))
+    for name in ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given"):
+        assert getattr(again, name) == getattr(trainer, name)
+    assert all(torch.equal(a, b) for a, b in zip(trainer.lower.actor.parameters(), again.lower.actor.parameters()))
+    again.train_episode()
+    assert again.episodes == 4 and again.store.counts()["pairs"] == 0
+    again.store.close()
+    trainer.store.close()
+
+
+def test_dipper_random_regularises_with_a_fixed_random_value(tmp_path):
+    """--algo dipper-random: eq. 15's λΔV term takes V_rand, a never-trained random network in V_L^k's
+    range [−1/(1−γ), 0], not the primitive's V_L^k; it stays the same while the primitive trains and
+    through a checkpoint round trip, and DPO steps on it with dipper-feasible's sign (−λ)."""
+    from trainer.train import CHECKPOINT, load_checkpoint
+
+    trainer = Trainer(tiny("dipper-random", tmp_path), Store.for_run(tmp_path))
+    assert trainer.signed_lam() == -trainer.config.lam
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.dpo_updates > 0 and math.isfinite(trainer.last_losses["higher_loss"])
+    batch = trainer.preferences.batch(np.arange(len(trainer.preferences)))
+    obs, subgoals = (torch.as_tensor(x).reshape(-1, x.shape[-1]) for x in (batch[0], batch[3]))
+    values = trainer.dpo_forward(batch)["values"].reshape(-1)
+    np.testing.assert_array_equal(values.numpy(), trainer.reference_values(obs, subgoals).numpy())
+    with torch.no_grad():
+        lower = trainer.lower.value(obs, subgoals)
+    assert not torch.allclose(values, lower, atol=1e-3)
+    bound = 1.0 / (1.0 - trainer.config.lower.gamma)
+    assert values.min() >= -bound and values.max() <= 0.0
+    assert values.std() > 0.01  # a function of (s, g), not a constant
+
+    trainer.save(tmp_path)
+    again = Trainer(tiny("dipper-random", tmp_path), Store.for_run(tmp_path))
+    again.load_state_dict(load_checkpoint(tmp_path / CHECKPOINT))
+    np.testing.assert_array_equal(again.reference_values(obs, subgoals).numpy(), values.numpy())
+    critic = [p.detach().clone() for p in trainer.lower.critic.parameters()]
+    trainer.train_episode()  # the primitive trains (and its normalisers move); V_rand does not
+    assert any(not torch.equal(a, b) for a, b in zip(critic, trainer.lower.critic.parameters()))
+    np.testing.assert_array_equal(trainer.reference_values(obs, subgoals).numpy(), values.numpy())
+    with torch.no_grad():
+        assert not torch.equal(trainer.lower.value(obs, subgoals), lower)
+    again.store.close()
+    trainer.store.close()

@@ -80,13 +80,16 @@ class RandomValue(nn.Module):
     value V_L^k in eq. 9's reference π_ref ∝ exp(m · V) (and so in eq. 15's λΔV term), Fig. 5's
     DIPPER with a random reference policy.
 
-    The network has the lower level's critic's width and depth (``EnsembleMLP``, one member, its
-    ``nn.Linear``-style initialisation) on V's own inputs (s, g), is initialised from a generator
-    seeded with ``seed`` and never trained (no parameter requires grad, none is given to an
-    optimiser). Its inputs are fixed maps, not the primitive's running normalisers, so its values
-    never move while the lower level trains: s clipped to ±``clip``, g mapped from the subgoal box
-    to [−1, 1]. The output is squashed into V_L^k's range [−1/(1−γ), 0] (the sparse −1/0 reward's
-    returns): V_rand = −σ(raw) / (1 − γ). Its weights are saved in the checkpoint (``Trainer.
+    The network has the lower level's critic's width and depth (an ``EnsembleMLP`` of one member)
+    on V's own inputs (s, g). It is drawn from a generator seeded with ``seed`` and never trained (no
+    parameter requires grad or is given to an optimiser). Its inputs are fixed maps, not the
+    primitive's running normalisers, so its values never move while the lower level trains: s
+    clipped to ±``clip`` and scaled by 1/√S, g mapped from the subgoal box to [−1, 1] and scaled by
+    1/√G, so the state and the subgoal weigh alike whatever their sizes. Weights are Gaussian, the
+    first layer N(0, 1) (its input has norm of order 1), the others N(0, 2/fan_in) (He), biases 0,
+    so the raw output has a spread of order 1 over the subgoal box rather than a near-constant.
+    The output is squashed into V_L^k's range [−1/(1−γ), 0] (the returns of the sparse −1/0
+    reward): V_rand = −σ(raw) / (1 − γ). Its weights are saved in the checkpoint (``Trainer.
     state_dict``, loaded back on resume); built again from the same seed they are the same too.
     """
 
@@ -96,16 +99,23 @@ class RandomValue(nn.Module):
         from trainer.sac import EnsembleMLP
 
         goal_low, goal_high = (torch.as_tensor(np.asarray(x, np.float32)) for x in (goal_low, goal_high))
-        self.net = EnsembleMLP(1, obs_dim + goal_low.shape[0], hidden, layers, 1,
-                               torch.Generator().manual_seed(seed)).requires_grad_(False)
+        generator = torch.Generator().manual_seed(seed)
+        self.net = EnsembleMLP(1, obs_dim + goal_low.shape[0], hidden, layers, 1, generator).requires_grad_(False)
+        with torch.no_grad():
+            for i, (weight, bias) in enumerate(zip(self.net.weights, self.net.biases)):
+                std = 1.0 if i == 0 else math.sqrt(2.0 / weight.shape[1])
+                weight.copy_(torch.randn(weight.shape, generator=generator) * std)
+                bias.zero_()
         self.register_buffer("goal_center", (goal_high + goal_low) / 2)
         self.register_buffer("goal_half", ((goal_high - goal_low) / 2).clamp_min(1e-6))
+        self.obs_dim, self.goal_dim = obs_dim, goal_low.shape[0]
         self.scale = 1.0 / (1.0 - gamma)
         self.clip = clip
 
     @torch.no_grad()
     def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """V_rand for (B, obs_dim) observations and (B, G) goals: (B,) values in [−1/(1−γ), 0]."""
-        obs = torch.as_tensor(obs, dtype=torch.float32).clamp(-self.clip, self.clip)
+        obs = torch.as_tensor(obs, dtype=torch.float32).clamp(-self.clip, self.clip) / math.sqrt(self.obs_dim)
         goal = (torch.as_tensor(goal, dtype=torch.float32) - self.goal_center) / self.goal_half
-        return -self.scale * torch.sigmoid(self.net(obs, goal)[0, :, 0])
+        raw = self.net(obs, goal / math.sqrt(self.goal_dim))[0, :, 0]
+        return -self.scale * torch.sigmoid(raw)
