@@ -193,7 +193,7 @@ def plot_sweep(folder: Path) -> list[Path]:
                 "subgoal distance (m): ‖subgoal − achieved after k steps‖", folder / "subgoal_distance")
     plot_curves(results, "labels", "eval_success_rate", "labels used", "eval success rate (held-out seeds)",
                 folder / "success_vs_labels",
-                skip=lambda rows: all(float(r["labels"]) == 0 for r in rows))  # a learner without labels (hier)
+                skip=lambda rows: all(float(r["labels"]) == 0 for r in rows))  # a learner without labels (hier, flat)
     written += [folder / f"{name}{suffix}" for name in FIGURES for suffix in (".png", ".svg")]
     for key, values in manifest.get("grid", {}).items():
         if len(values) > 1:
