@@ -163,7 +163,7 @@ def test_dipper_demo_writes_the_demonstration_and_refuses_bad_input(tmp_path):
     assert not (tmp_path / "bad.npz").exists()
 
 
-@pytest.mark.parametrize("env_name, algo", [("push", "dipper-reparam"), ("pick_and_place", "hier")])
+@pytest.mark.parametrize("env_name, algo", [("push", "dipper-reparam"), ("pick_and_place", "hier"), ("push", "flat")])
 def test_train_and_eval_through_the_cli(env_name, algo, tmp_path):
     run_dir = tmp_path / env_name
     report = train_then_eval(env_name, algo, 98, run_dir, SMALL, episodes=2)

@@ -43,8 +43,8 @@ class TrainConfig:
     π_ref ∝ exp(m V_L) implies, −λΔV), dipper-reparam (eq. 15 + a reparameterised V_L^k term),
     dipper-no-v (λ = 0), dipper-random (dipper-feasible with eq. 9's π_ref ∝ exp(m V) built on a
     fixed random value function V_rand in place of the primitive's V_L^k: a never-trained network
-    the shape of the lower level's critic, initialised from --seed, squashed into V_L^k's range
-    [−1/(1−γ), 0] as −σ(raw)/(1−γ); Fig. 5's random reference), hier (SAC on the environment
+    of the lower critic's width and depth on (s, g), drawn from --seed, squashed into V_L^k's range
+    [−1/(1−γ), 0] as −σ(raw)/(1−γ), saved in the checkpoint; Fig. 5's random reference), hier (SAC on the environment
     reward), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
     path, to measure the primitive alone) or flat (no higher level: single-level goal-conditioned
     SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
