@@ -16,7 +16,7 @@ so one variant costs 3 × 8 minutes of a core per comparison. This script separa
    ``--episodes`` held-out mazes, beside the untrained π_U (goal-only) and the shortest-path oracle.
 
 A fit spec is ``key=value`` pairs joined by commas: ``n`` labels (0: the untrained π_U), ``spl`` DPO
-steps per label, ``hidden``/``layers`` of π_U, ``wd`` (AdamW weight decay), ``kl`` (--dpo-kl), ``lr``,
+steps per label, ``hidden``/``layers``/``arch`` (mlp or conv) of π_U, ``wd`` (AdamW weight decay), ``kl`` (--dpo-kl), ``lr``,
 ``lam`` (λ as it enters the logit; 0: dipper-no-v), ``ref`` (behaviour or none), ``alpha`` (α of
 eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π_U), ``eps``
 (--label-smoothing). ``oracle`` alone is
@@ -50,23 +50,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from db import Store  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
-from trainer.higher import SubgoalPolicy  # noqa: E402
 from trainer.train import CHECKPOINT, ORACLE_CELLS, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
-            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0, "bc": 0, "bc_oracle": 0}
+            "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0, "bc": 0, "bc_oracle": 0, "arch": "mlp"}
 
 
 def parse_fit(spec: str) -> dict:
-    if spec == "oracle":
-        return {"oracle": True}
+    if spec.split(",")[0] == "oracle":  # oracle[,noise=M]: its waypoints, optionally with Gaussian noise (m)
+        noise = dict(item.partition("=")[::2] for item in spec.split(",")[1:]).get("noise", "0")
+        return {"oracle": True, "noise": float(noise)}
     fit = dict(DEFAULTS)
     for item in filter(None, spec.split(",")):
         key, _, value = item.partition("=")
         if key not in DEFAULTS:
             raise SystemExit(f"unknown fit key {key!r} in {spec!r}; use {', '.join(DEFAULTS)} (or the word oracle)")
-        fit[key] = value if key == "ref" else type(DEFAULTS[key])(float(value))
+        fit[key] = value if key in ("ref", "arch") else type(DEFAULTS[key])(float(value))
     return fit
 
 
@@ -101,8 +101,9 @@ def fresh_policy(trainer: Trainer, fit: dict, seed: int) -> None:
     trainer.config = dataclasses.replace(config, dpo_kl=fit["kl"], dpo_reference=fit["ref"], algo="dipper",
                                          alpha=fit["alpha"], dpo_anchor_tau=fit["tau"],
                                          label_smoothing=fit["eps"])
-    trainer.policy = SubgoalPolicy(trainer.policy.net[0].in_features, trainer.subgoal_low, trainer.subgoal_high,
-                                   fit["hidden"], fit["layers"], init_log_std=config.higher_init_log_std)
+    trainer.config = dataclasses.replace(trainer.config, higher_hidden=fit["hidden"], higher_layers=fit["layers"],
+                                         higher_arch=fit["arch"])
+    trainer.policy = trainer.new_policy(trainer.policy.input_dim)
     trainer.policy_optimizer = torch.optim.AdamW(trainer.policy.parameters(), lr=fit["lr"], weight_decay=fit["wd"])
     trainer.anchor_policy = copy.deepcopy(trainer.policy).requires_grad_(False) if fit["kl"] > 0 else None
     trainer.lam = fit["lam"]  # dipper: signed_lam() is +lam, so lam here is λ as it enters the logit
@@ -130,6 +131,20 @@ def greedy_proposals(trainer: Trainer, candidates: int, widen: float):
 
     best.picked = []
     return best
+
+
+def noisy(propose, noise: float, seed: int, trainer: Trainer):
+    """``propose`` with N(0, noise²) added to each subgoal's x and y (m), kept in the box: how precise
+    must subgoals be for this primitive?"""
+    rng = np.random.default_rng(seed)
+
+    def proposal(obs: dict, explore: bool, env=None, widen: float = 0.0):
+        subgoal, action, logp = propose(obs, explore, env=env, widen=widen)
+        subgoal = subgoal.copy()
+        subgoal[:2] += rng.normal(0.0, noise, size=2)
+        return np.clip(subgoal, trainer.subgoal_low, trainer.subgoal_high).astype(np.float32), action, logp
+
+    return proposal
 
 
 def recorded_oracle(trainer: Trainer):
@@ -168,6 +183,9 @@ def behaviour_cloning(trainer: Trainer, fit: dict, seed: int) -> int:
         trainer.policy_optimizer.zero_grad()
         loss.backward()
         trainer.policy_optimizer.step()
+    with torch.no_grad():
+        mean = trainer.policy.sample(inputs, anchor, deterministic=True)
+    behaviour_cloning.fit_error = float((mean - target)[:, :2].norm(dim=-1).mean())  # m, on its own examples
     return len(target)
 
 
@@ -224,6 +242,8 @@ def main() -> None:
             trainer.propose_subgoal = Trainer.propose_subgoal.__get__(trainer)
             if fit.get("oracle"):
                 trainer.config = dataclasses.replace(base_config, algo="oracle")
+                if fit["noise"]:
+                    trainer.propose_subgoal = noisy(Trainer.propose_subgoal.__get__(trainer), fit["noise"], p, trainer)
                 row = {"fit": spec}
             else:
                 fresh_policy(trainer, fit, seed=p)
@@ -235,13 +255,15 @@ def main() -> None:
                 steps = 0 if fit["bc"] else int(n * fit["spl"])
                 for _ in range(steps):
                     trainer.dpo_step()
+                extra = {}
                 if fit["bc"]:
                     n = behaviour_cloning(trainer, fit, seed=p)
+                    extra["bc_fit_error_m"] = behaviour_cloning.fit_error
                 if fit["greedy"] and not fit["bc"]:
                     trainer.propose_subgoal = greedy_proposals(trainer, int(fit["greedy"]), fit["widen"])
                 row = {"fit": spec, "labels": n, "dpo_steps": steps, "test_accuracy": accuracy(trainer, test),
                        "train_accuracy": accuracy(trainer, trainer.preferences) if n else float("nan"),
-                       **mean_offsets(trainer, test)}
+                       **mean_offsets(trainer, test), **extra}
             row.update(primitive=folder.name, **trainer.evaluate(args.episodes, args.eval_seed),
                        seconds=round(time.perf_counter() - started, 1))
             print(json.dumps(row), flush=True)

@@ -1,6 +1,7 @@
 """π_U's log-density matches torch.distributions' tanh-Gaussian, and samples stay in the box."""
 
 import numpy as np
+import pytest
 import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import AffineTransform, TanhTransform
@@ -65,3 +66,52 @@ def test_widen_spreads_one_draw_and_leaves_the_policy_alone():
     before = policy.log_prob(inputs[:1], subgoal, anchor[:1])
     policy.sample(inputs, anchor, widen=3.0)
     torch.testing.assert_close(policy.log_prob(inputs[:1], subgoal, anchor[:1]), before)
+
+
+def test_maze_encoder_draws_gripper_and_goal_where_they_are_and_sees_walls():
+    """``--higher-arch conv``: the blobs peak in the gripper's and the goal's cells, and a wall
+    flipped in the grid changes the features."""
+    from trainer.higher import MazeEncoder
+    from trainer.tasks import TASKS
+
+    env = TASKS["maze"].make()
+    obs, _ = env.reset(seed=3)
+    maze = env.unwrapped
+    encoder = MazeEncoder(maze.maze.shape, maze.grid_origin, maze.cell_size, state_dim=3)
+    raw = torch.as_tensor(np.concatenate([obs["observation"], obs["desired_goal"]]), dtype=torch.float32)[None]
+    for xy in (obs["achieved_goal"][:2], obs["desired_goal"][:2]):
+        blob = encoder._blob(torch.as_tensor(xy, dtype=torch.float32)[None])[0]
+        peak = np.unravel_index(int(blob.argmax()), blob.shape)
+        assert tuple(peak) == tuple(maze.point_cell(np.asarray(xy)))
+    torch.manual_seed(0)
+    features = encoder(raw)
+    assert features.shape == (1, encoder.out_dim)
+    flipped = raw.clone()
+    free = int(np.flatnonzero(maze.maze.reshape(-1) == 0)[0])
+    flipped[0, 3 + free] = 1.0
+    assert not torch.allclose(encoder(flipped), features)
+    torch.testing.assert_close(encoder(raw.clone()), features)
+    env.close()
+
+
+def test_conv_policy_trains_from_labels_and_starts_at_the_goal(tmp_path):
+    from db import Store
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.sac import SACConfig
+    from trainer.train import Trainer
+
+    config = TrainConfig(algo="dipper", run_dir=str(tmp_path), higher_arch="conv", pairing="branch", holdout_share=0.0,
+                         lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+                         higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    obs = trainer.env.reset(seed=5)[0]
+    subgoal, _, _ = trainer.propose_subgoal(obs, explore=False)
+    np.testing.assert_allclose(subgoal, np.clip(obs["desired_goal"], trainer.subgoal_low, trainer.subgoal_high), atol=2e-3)
+    conv_before = [p.detach().clone() for p in trainer.policy.encoder.parameters()]
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.dpo_updates > 0
+    assert any(not torch.equal(a, b) for a, b in zip(conv_before, trainer.policy.encoder.parameters()))
+    trainer.store.close()
+    with pytest.raises(ConfigError, match="--higher-arch conv reads the maze grid"):
+        TrainConfig(env="push", higher_arch="conv").validate()

@@ -27,6 +27,7 @@ CHOICES = {  # the flags that take one of a few words
     "twin_noise": ("common", "independent"),
     "twin_explore": ("all", "one"),
     "dpo_reference": ("behaviour", "none"),
+    "higher_arch": ("mlp", "conv"),
 }
 
 
@@ -100,6 +101,9 @@ class TrainConfig:
     """width of the higher-level policy's hidden layers (A.2.1: 512)"""
     higher_layers: int = 3
     """hidden layers of the higher-level policy (A.2.1: 3)"""
+    higher_arch: str = "mlp"
+    """π_U's network: mlp (A.2.1) or conv (maze only: 3×3 convolutions over the maze grid with the
+    gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP)"""
     higher_init_log_std: float = -1.0
     """π_U's log σ at the start (pre-tanh): 0 spreads the first subgoals over most of the box, −1.5
     keeps them within a few cm of the anchor"""
@@ -174,6 +178,8 @@ class TrainConfig:
         if self.algo == "oracle" and self.env != "maze":
             raise ConfigError(f"--algo oracle needs the maze's shortest paths; use --env maze (got {self.env!r})")
         task = TASKS[self.env]
+        if self.higher_arch == "conv" and self.env != "maze":
+            raise ConfigError(f"--higher-arch conv reads the maze grid; use --env maze or --higher-arch mlp (got {self.env!r})")
         if self.pairing == "branch" and self.segment_length not in (0, 1):
             raise ConfigError(f"--pairing branch compares one-step segments; drop --segment-length "
                               f"{self.segment_length} (or pass 1), or use --pairing same-start")
@@ -196,6 +202,8 @@ class TrainConfig:
         """Higher-level steps per preference segment (``segment_length``, 0 resolved to an episode; 1
         with branch pairing)."""
         task = TASKS[self.env]
+        if self.higher_arch == "conv" and self.env != "maze":
+            raise ConfigError(f"--higher-arch conv reads the maze grid; use --env maze or --higher-arch mlp (got {self.env!r})")
         if self.pairing == "branch":
             return 1
         return self.segment_length or task.horizon // task.subgoal_period

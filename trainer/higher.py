@@ -21,6 +21,47 @@ def mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
     return nn.Sequential(*modules)
 
 
+class MazeEncoder(nn.Module):
+    """Convolutional features of the maze for π_U (``--higher-arch conv``): which way around the walls.
+
+    An MLP on the flat 110-cell grid has to learn every wall layout separately; measured offline
+    (``benchmarks/offline_dpo.py``), one cloned from 1,500 shortest-path waypoints of 100 mazes
+    scored below the goal-proposing π_U it started from. Here the grid is an image with three
+    channels: the walls, and Gaussian blobs (σ = one cell) at the gripper and at the goal; three
+    3×3 convolutions see walls, gripper and goal side by side wherever they are, a linear layer
+    turns them into ``out`` features. Input: the raw (unnormalised) higher-level input
+    [state (gripper x, y, z first), cells row-major, desired goal].
+    """
+
+    def __init__(self, grid_shape: tuple[int, int], grid_origin: np.ndarray, cell_size: float, state_dim: int,
+                 channels: int = 32, out: int = 128):
+        super().__init__()
+        rows, cols = grid_shape
+        centres = np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1)
+        centres = np.asarray(grid_origin, np.float64) + (centres + 0.5) * cell_size  # (H, W, 2) world x, y
+        self.register_buffer("centres", torch.as_tensor(centres, dtype=torch.float32))
+        self.grid_shape, self.state_dim, self.cell_size = (rows, cols), state_dim, float(cell_size)
+        self.conv = nn.Sequential(
+            nn.Conv2d(3, channels, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, padding=1), nn.ReLU(),
+        )
+        self.head = nn.Sequential(nn.Linear(channels * rows * cols, out), nn.ReLU())
+        self.out_dim = out
+
+    def _blob(self, xy: torch.Tensor) -> torch.Tensor:
+        gap = ((self.centres - xy[:, None, None, :]) ** 2).sum(-1)  # (B, H, W)
+        return torch.exp(-gap / (2 * self.cell_size**2))
+
+    def forward(self, raw: torch.Tensor) -> torch.Tensor:
+        rows, cols = self.grid_shape
+        batch = raw.shape[:-1]
+        raw = raw.reshape(-1, raw.shape[-1])
+        walls = raw[:, self.state_dim : self.state_dim + rows * cols].reshape(-1, rows, cols)
+        image = torch.stack([walls, self._blob(raw[:, :2]), self._blob(raw[:, -3:-1])], dim=1)
+        return self.head(self.conv(image).flatten(1)).reshape(*batch, self.out_dim)
+
+
 class SubgoalPolicy(nn.Module):
     """π_U(g | s, g*) with g = low + (tanh(u) + 1)/2 · (high − low), u ~ N(μ, σ(s, g*)).
 
@@ -32,14 +73,17 @@ class SubgoalPolicy(nn.Module):
     """
 
     def __init__(self, input_dim: int, subgoal_low: np.ndarray, subgoal_high: np.ndarray, hidden: int, layers: int,
-                 init_log_std: float = 0.0):
+                 init_log_std: float = 0.0, encoder: MazeEncoder | None = None):
         super().__init__()
+        # with an encoder, inputs are [normalised input (input_dim), raw input (input_dim)]; the MLP
+        # sees the normalised one and the encoder's features of the raw one
+        self.encoder, self.input_dim = encoder, input_dim
         low = torch.as_tensor(subgoal_low, dtype=torch.float32)
         high = torch.as_tensor(subgoal_high, dtype=torch.float32)
         self.register_buffer("low", low)
         self.register_buffer("half_range", (high - low) / 2)
         self.subgoal_dim = int(low.shape[0])
-        self.net = mlp(input_dim, 2 * self.subgoal_dim, hidden, layers)
+        self.net = mlp(input_dim + (encoder.out_dim if encoder else 0), 2 * self.subgoal_dim, hidden, layers)
         # a near-zero last layer: the first subgoals are the anchor (or the box centre) with σ = e^init_log_std in u
         nn.init.uniform_(self.net[-1].weight, -1e-3, 1e-3)
         nn.init.zeros_(self.net[-1].bias)
@@ -47,6 +91,8 @@ class SubgoalPolicy(nn.Module):
 
     def gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u)."""
+        if self.encoder is not None:
+            inputs = torch.cat([inputs[..., : self.input_dim], self.encoder(inputs[..., self.input_dim :])], -1)
         offset, log_std = self.net(inputs).chunk(2, dim=-1)
         mean = offset if anchor is None else self._unsquash(anchor, margin=1e-3) + offset
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)

@@ -26,7 +26,7 @@ import torch
 from db import Segment, Store
 from trainer.config import LABEL_LEARNERS, PAIRLESS, ConfigError, TrainConfig
 from trainer.demos import DEMO_FILE, record_demo
-from trainer.higher import RandomValue, SubgoalPolicy
+from trainer.higher import MazeEncoder, RandomValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, gaussian_kl, preference_logit
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
@@ -196,10 +196,7 @@ class Trainer:
             # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
             self.higher_buffer = self._buffer(self.higher_steps, goal_dim, dataclasses.replace(config.lower, her_window=0))
         else:
-            self.policy = SubgoalPolicy(
-                obs_dim + goal_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
-                init_log_std=config.higher_init_log_std,
-            )
+            self.policy = self.new_policy(obs_dim + goal_dim)
             self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.higher_lr)
             self.lam = 0.0 if config.algo == "dipper-no-v" else config.lam
             # π_anchor of the KL term: an EMA of π_U's parameters (only its copy's forward pass is used)
@@ -242,6 +239,15 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self.last_eval: dict[str, float] = {}
 
+    def new_policy(self, input_dim: int) -> SubgoalPolicy:
+        """π_U as ``--higher-hidden``, ``--higher-layers``, ``--higher-arch`` and ``--higher-init-log-std`` make it."""
+        config, unwrapped = self.config, self.env.unwrapped
+        encoder = None
+        if config.higher_arch == "conv":
+            encoder = MazeEncoder(unwrapped.maze.shape, unwrapped.grid_origin, unwrapped.cell_size, self.state_dim)
+        return SubgoalPolicy(input_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
+                             init_log_std=config.higher_init_log_std, encoder=encoder)
+
     def _buffer(self, horizon: int, action_dim: int, sac: SACConfig, n_episodes: int | None = None) -> HERBuffer:
         goal_dim = self.subgoal_low.shape[0]
         return HERBuffer(
@@ -259,6 +265,8 @@ class Trainer:
     # -- acting -----------------------------------------------------------------------------------
     def higher_inputs(self, obs: np.ndarray | torch.Tensor, goal: np.ndarray | torch.Tensor) -> torch.Tensor:
         x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)], -1)
+        if self.config.higher_arch == "conv":  # MazeEncoder reads the raw grid and positions beside
+            return torch.cat([self.higher_normalizer.normalize(x), x], -1)
         return self.higher_normalizer.normalize(x)
 
     def anchor(self, goal: np.ndarray, achieved: np.ndarray) -> np.ndarray | None:
