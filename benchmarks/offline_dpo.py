@@ -159,23 +159,36 @@ def recorded_oracle(trainer: Trainer):
     return oracle
 
 
-def behaviour_cloning(trainer: Trainer, fit: dict, seed: int) -> int:
-    """Fit π_U by maximum likelihood to the greedy planner's (or the oracle's) picks on ``fit["bc"]`` training mazes."""
+def planner_picks(trainer: Trainer, fit: dict, episodes: int, first_seed: int) -> tuple[torch.Tensor, ...]:
+    """The greedy planner's (or the oracle's) (π_U inputs, anchor, picked subgoal) on ``episodes``
+    training mazes from ``first_seed`` (training seeds: below EVAL_SEED_BASE)."""
     planner = recorded_oracle(trainer) if fit["bc_oracle"] else greedy_proposals(trainer, int(fit["greedy"]), fit["widen"])
     trainer.propose_subgoal = planner
     env = trainer.task.make()
-    for i in range(int(fit["bc"])):
-        obs, _ = env.reset(seed=10_000 * (seed + 1) + i)  # training seeds: below EVAL_SEED_BASE
+    for i in range(episodes):
+        obs, _ = env.reset(seed=first_seed + i)
         trainer.run_episode(env, obs, explore=False)
     env.close()
     trainer.propose_subgoal = Trainer.propose_subgoal.__get__(trainer)
     obs = np.stack([o["observation"] for o, _ in planner.picked])
     goal = np.stack([o["desired_goal"] for o, _ in planner.picked])
     achieved = np.stack([o["achieved_goal"] for o, _ in planner.picked])
-    target = torch.as_tensor(np.stack([g for _, g in planner.picked]))
-    inputs = trainer.higher_inputs(obs, goal)
     anchor = trainer.anchor(goal, achieved)
-    anchor = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
+    return (trainer.higher_inputs(obs, goal), None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32),
+            torch.as_tensor(np.stack([g for _, g in planner.picked])))
+
+
+def fit_error(trainer: Trainer, inputs: torch.Tensor, anchor: torch.Tensor | None, target: torch.Tensor) -> float:
+    """Mean x, y distance of π_U's mean subgoal from the planner's pick (m)."""
+    with torch.no_grad():
+        mean = trainer.policy.sample(inputs, anchor, deterministic=True)
+    return float((mean - target)[:, :2].norm(dim=-1).mean())
+
+
+def behaviour_cloning(trainer: Trainer, fit: dict, seed: int) -> int:
+    """Fit π_U by maximum likelihood to the greedy planner's (or the oracle's) picks on ``fit["bc"]``
+    training mazes; its error on them and on the picks of 20 other mazes (the same planner's states)."""
+    inputs, anchor, target = planner_picks(trainer, fit, int(fit["bc"]), 10_000 * (seed + 1))
     rng = np.random.default_rng(seed)
     for _ in range(int(fit["n"] * fit["spl"]) or 2000):
         idx = torch.as_tensor(rng.integers(0, len(target), size=trainer.config.higher_batch_size))
@@ -183,9 +196,8 @@ def behaviour_cloning(trainer: Trainer, fit: dict, seed: int) -> int:
         trainer.policy_optimizer.zero_grad()
         loss.backward()
         trainer.policy_optimizer.step()
-    with torch.no_grad():
-        mean = trainer.policy.sample(inputs, anchor, deterministic=True)
-    behaviour_cloning.fit_error = float((mean - target)[:, :2].norm(dim=-1).mean())  # m, on its own examples
+    behaviour_cloning.fit_error = fit_error(trainer, inputs, anchor, target)
+    behaviour_cloning.new_maze_error = fit_error(trainer, *planner_picks(trainer, fit, 20, 10_000 * (seed + 1) + 5_000))
     return len(target)
 
 
@@ -259,6 +271,7 @@ def main() -> None:
                 if fit["bc"]:
                     n = behaviour_cloning(trainer, fit, seed=p)
                     extra["bc_fit_error_m"] = behaviour_cloning.fit_error
+                    extra["bc_new_maze_error_m"] = behaviour_cloning.new_maze_error
                 if fit["greedy"] and not fit["bc"]:
                     trainer.propose_subgoal = greedy_proposals(trainer, int(fit["greedy"]), fit["widen"])
                 row = {"fit": spec, "labels": n, "dpo_steps": steps, "test_accuracy": accuracy(trainer, test),

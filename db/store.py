@@ -23,6 +23,7 @@ from pathlib import Path
 
 from sqlalchemy import bindparam, create_engine, event, exists, func, inspect, select, update
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import sessionmaker
 from sqlalchemy.schema import CreateIndex, CreateTable
 
@@ -162,6 +163,20 @@ def _upgrade_labels_table(engine: Engine) -> None:
         raw.close()
 
 
+def _create_tables(engine: Engine, tries: int = 5) -> None:
+    """``create_all``, safe when another process (``dipper serve``'s trainer child and server) makes
+    the same new store at the same moment: SQLite may then refuse a CREATE with "already exists"
+    after both checked; the next try sees the table and skips it."""
+    for attempt in range(tries):
+        try:
+            Base.metadata.create_all(engine)
+            return
+        except OperationalError as exc:
+            if "already exists" not in str(exc) or attempt == tries - 1:
+                raise
+            time.sleep(0.05 * (attempt + 1))
+
+
 class Store:
     """The preference store of one run."""
 
@@ -169,7 +184,7 @@ class Store:
         self.url = url
         self.engine = _make_engine(url)
         _upgrade_labels_table(self.engine)
-        Base.metadata.create_all(self.engine)
+        _create_tables(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._queue = PairQueue()  # this process's leases and hand-out order
         self._queue_lock = threading.Lock()  # request threads and the writer thread share the queue

@@ -261,3 +261,20 @@ def test_retract_label_refuses_and_changes_nothing(tmp_path):
         store.retract_label(label_id, "ann", now=record.answered_at, within_seconds=60)
     assert store.counts()["labels"] == 0 and store.retracted_label_ids() == {label_id}
     store.close()
+
+
+def test_processes_opening_one_new_store_at_once_all_succeed(tmp_path):
+    """`dipper serve`'s trainer child and server make the same new store at the same moment: none of
+    several processes started together fails with SQLite's "table ... already exists"."""
+    import time
+
+    code = ("import sys, time; from db import Store; t = float(sys.argv[2]); time.sleep(max(0, t - time.time()));"
+            "Store.for_run(sys.argv[1]).close()")
+    for round_ in range(3):
+        run_dir = tmp_path / f"run{round_}"
+        run_dir.mkdir()
+        start = time.time() + 4  # all import first, then open together
+        procs = [subprocess.Popen([sys.executable, "-c", code, str(run_dir), str(start)], stderr=subprocess.PIPE,
+                                  text=True) for _ in range(6)]
+        errors = [p.communicate(timeout=120)[1] for p in procs]
+        assert [p.returncode for p in procs] == [0] * 6, "\n".join(errors)
