@@ -202,8 +202,6 @@ class TrainConfig:
         """Higher-level steps per preference segment (``segment_length``, 0 resolved to an episode; 1
         with branch pairing)."""
         task = TASKS[self.env]
-        if self.higher_arch == "conv" and self.env != "maze":
-            raise ConfigError(f"--higher-arch conv reads the maze grid; use --env maze or --higher-arch mlp (got {self.env!r})")
         if self.pairing == "branch":
             return 1
         return self.segment_length or task.horizon // task.subgoal_period
