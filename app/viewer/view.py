@@ -366,7 +366,6 @@ class ResearchView:
     def _show_rollout(self, rollout: LiveRollout) -> None:
         with self.lock, self.server.atomic():
             self.mode = "live"
-            self.shown = rollout
             self.tracks = {"live": Track.from_rollout(rollout)}
             self.live.show(self.tracks["live"])
             self.live.frame.visible = True
@@ -380,6 +379,7 @@ class ResearchView:
             self.unwrapped.set_replay_state(rollout.context, rollout.desired_goal, rollout.replay_states[0])
             self._show_model()
             self._restart_playback(len(rollout.achieved))
+            self.shown = rollout  # last: whoever reads it unlocked finds the scene already showing it
 
     # -- pairs ------------------------------------------------------------------------------------
     def show_pair(self, pair_id: int, left: Segment, right: Segment) -> None:
