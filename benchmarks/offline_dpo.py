@@ -97,12 +97,9 @@ def extend(target: PreferenceDataset, source: PreferenceDataset, idx) -> None:
 def fresh_policy(trainer: Trainer, fit: dict, seed: int) -> None:
     """π_U as ``dipper train`` initialises it, with the fit's size, optimiser and DPO settings."""
     torch.manual_seed(seed)
-    config = trainer.config
-    trainer.config = dataclasses.replace(config, dpo_kl=fit["kl"], dpo_reference=fit["ref"], algo="dipper",
-                                         alpha=fit["alpha"], dpo_anchor_tau=fit["tau"],
-                                         label_smoothing=fit["eps"])
-    trainer.config = dataclasses.replace(trainer.config, higher_hidden=fit["hidden"], higher_layers=fit["layers"],
-                                         higher_arch=fit["arch"])
+    trainer.config = dataclasses.replace(trainer.config, dpo_kl=fit["kl"], dpo_reference=fit["ref"], algo="dipper",
+                                         alpha=fit["alpha"], dpo_anchor_tau=fit["tau"], label_smoothing=fit["eps"],
+                                         higher_hidden=fit["hidden"], higher_layers=fit["layers"], higher_arch=fit["arch"])
     trainer.policy = trainer.new_policy(trainer.policy.input_dim)
     trainer.policy_optimizer = torch.optim.AdamW(trainer.policy.parameters(), lr=fit["lr"], weight_decay=fit["wd"])
     trainer.anchor_policy = copy.deepcopy(trainer.policy).requires_grad_(False) if fit["kl"] > 0 else None
