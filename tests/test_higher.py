@@ -115,3 +115,82 @@ def test_conv_policy_trains_from_labels_and_starts_at_the_goal(tmp_path):
     trainer.store.close()
     with pytest.raises(ConfigError, match="--higher-arch conv reads the maze grid"):
         TrainConfig(env="push", higher_arch="conv").validate()
+
+
+def test_maze_planner_counts_maze_steps_as_bfs_does_and_never_proposes_a_wall():
+    """``--higher-arch plan``: the fixed planning layer's steps from the goal are the maze's BFS
+    steps (``goal_field``) on every reached cell; π_U starts at the goal (its mode, and nearly all
+    its draws' cells); walls get no probability even where the head prefers them, and a head that
+    prefers a free cell makes that cell's centre π_U's mode; log π_U is the mixture's density."""
+    from trainer.higher import MazePlanner
+    from trainer.tasks import TASKS
+
+    env = TASKS["maze"].make()
+    maze = env.unwrapped
+    rows, cols = maze.maze.shape
+    planner = MazePlanner(maze.maze.shape, maze.grid_origin, maze.cell_size, state_dim=3)
+    low, high = maze.subgoal_low, maze.subgoal_high
+    policy = SubgoalPolicy(3 + rows * cols + 3, low, high, hidden=16, layers=1, init_log_std=-1.0, planner=planner)
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        raw = torch.as_tensor(np.concatenate([obs["observation"], obs["desired_goal"]]), dtype=torch.float32)[None]
+        field = maze._field().steps
+        goal = planner._cell_index(raw[:, -3:-1])
+        steps = planner.maze_steps(torch.as_tensor(1.0 - maze.maze, dtype=torch.float32)[None], goal)[0].numpy()
+        reached = field >= 0
+        np.testing.assert_allclose(steps[reached], field[reached], atol=1e-3)
+        assert np.all(steps[maze.maze == 1] == planner.iterations)
+        inputs = torch.cat([raw, raw], -1)  # [normalised, raw]: the MLP's half is only read for log σ
+        np.testing.assert_allclose(policy.sample(inputs, deterministic=True)[0].detach().numpy(),
+                                   np.clip(obs["desired_goal"], low, high), atol=1e-4)
+
+    walls = maze.maze.reshape(-1) == 1
+    wall, free = int(np.flatnonzero(walls)[0]), int(np.flatnonzero(~walls)[0])
+    with torch.no_grad():
+        planner.goal_bonus.zero_()
+        planner.head[-1].weight.zero_()
+        for cell in (wall, free):
+            planner.head[-1].bias.zero_()
+            original = planner.head.forward
+            bias = torch.zeros(rows * cols)
+            bias[cell] = 50.0
+            planner.head.forward = lambda x, bias=bias: bias.reshape(1, 1, rows, cols).expand(len(x), 1, rows, cols)
+            log_p, points = planner(raw)
+            mode = policy.sample(inputs, deterministic=True)[0].numpy()
+            density = policy.log_prob(inputs, torch.as_tensor(mode)[None])
+            planner.head.forward = original
+            assert float(log_p[0, walls].exp().sum()) < 1e-6
+            if cell == free:
+                np.testing.assert_allclose(mode[:2], maze.cell_center(divmod(free, cols)), atol=1e-4)
+                # the density at the mode: the one component's tanh-Gaussian peak
+                u = policy._unsquash(torch.as_tensor(mode)[None], 1e-5)
+                log_det = (2 * (np.log(2) - u - torch.nn.functional.softplus(-2 * u)) + torch.log(policy.half_range)).sum()
+                _, log_std = policy.gaussian(inputs)
+                peak = (-log_std - 0.5 * np.log(2 * np.pi)).sum() - log_det
+                torch.testing.assert_close(density[0], peak, atol=1e-3, rtol=0)
+            else:  # every free cell alike
+                np.testing.assert_allclose(log_p[0, ~walls].exp().numpy(), 1 / (~walls).sum(), rtol=1e-4)
+    env.close()
+
+
+def test_plan_policy_trains_from_labels_and_starts_at_the_goal(tmp_path):
+    from db import Store
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.sac import SACConfig
+    from trainer.train import Trainer
+
+    config = TrainConfig(algo="dipper", run_dir=str(tmp_path), higher_arch="plan", pairing="branch", holdout_share=0.0,
+                         lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+                         higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    obs = trainer.env.reset(seed=5)[0]
+    subgoal, _, _ = trainer.propose_subgoal(obs, explore=False)
+    np.testing.assert_allclose(subgoal, np.clip(obs["desired_goal"], trainer.subgoal_low, trainer.subgoal_high), atol=2e-3)
+    head_before = [p.detach().clone() for p in trainer.policy.planner.parameters()]
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.dpo_updates > 0
+    assert any(not torch.equal(a, b) for a, b in zip(head_before, trainer.policy.planner.parameters()))
+    trainer.store.close()
+    with pytest.raises(ConfigError, match="--higher-arch plan reads the maze grid"):
+        TrainConfig(env="push", higher_arch="plan").validate()

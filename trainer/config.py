@@ -27,7 +27,7 @@ CHOICES = {  # the flags that take one of a few words
     "twin_noise": ("common", "independent"),
     "twin_explore": ("all", "one"),
     "dpo_reference": ("behaviour", "none"),
-    "higher_arch": ("mlp", "conv"),
+    "higher_arch": ("mlp", "conv", "plan"),
 }
 
 
@@ -102,8 +102,10 @@ class TrainConfig:
     higher_layers: int = 3
     """hidden layers of the higher-level policy (A.2.1: 3)"""
     higher_arch: str = "mlp"
-    """π_U's network: mlp (A.2.1) or conv (maze only: 3×3 convolutions over the maze grid with the
-    gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP)"""
+    """π_U's network: mlp (A.2.1), conv (maze only: 3×3 convolutions over the maze grid with the
+    gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP) or plan (maze
+    only: a choice among the free cells from their maze steps to the gripper and to the goal,
+    ``trainer.higher.MazePlanner``; the MLP gives log σ)"""
     higher_init_log_std: float = -1.0
     """π_U's log σ at the start (pre-tanh): 0 spreads the first subgoals over most of the box, −1.5
     keeps them within a few cm of the anchor"""
@@ -178,8 +180,12 @@ class TrainConfig:
         if self.algo == "oracle" and self.env != "maze":
             raise ConfigError(f"--algo oracle needs the maze's shortest paths; use --env maze (got {self.env!r})")
         task = TASKS[self.env]
-        if self.higher_arch == "conv" and self.env != "maze":
-            raise ConfigError(f"--higher-arch conv reads the maze grid; use --env maze or --higher-arch mlp (got {self.env!r})")
+        if self.higher_arch in ("conv", "plan") and self.env != "maze":
+            raise ConfigError(f"--higher-arch {self.higher_arch} reads the maze grid; use --env maze or --higher-arch mlp "
+                              f"(got {self.env!r})")
+        if self.higher_arch == "plan" and self.algo == "dipper-reparam":
+            raise ConfigError("--higher-arch plan draws its cell without reparameterisation, so dipper-reparam's "
+                              "feasibility gradient cannot reach it; use --algo dipper-feasible (or another) with plan")
         if self.pairing == "branch" and self.segment_length not in (0, 1):
             raise ConfigError(f"--pairing branch compares one-step segments; drop --segment-length "
                               f"{self.segment_length} (or pass 1), or use --pairing same-start")

@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trainer.losses import gaussian_kl
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
 
 
@@ -62,6 +64,77 @@ class MazeEncoder(nn.Module):
         return self.head(self.conv(image).flatten(1)).reshape(*batch, self.out_dim)
 
 
+class MazePlanner(nn.Module):
+    """π_U's choice among the maze's free cells (``--higher-arch plan``, maze only).
+
+    A value-iteration-style planning layer (Tamar et al. 2016, value iteration networks) with the
+    grid's 4-neighbour moves as its fixed transition: from the gripper's cell and from the goal's
+    cell, ``iterations`` rounds of v ← free · max(v, γ · max over the 4 neighbours of v) give every
+    free cell its number of maze steps to each (d = log v / log γ, capped at ``iterations``). It has
+    no parameters and reads only the observation (the grid, the gripper's and the goal's positions).
+    What π_U learns is which cell to propose: a per-cell network (1×1 convolutions, so one rule for
+    every cell of every maze) turns [d to the gripper, d to the goal] into a logit; walls are never
+    proposed; the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a mixture over
+    the cells' points. At initialisation the goal's cell has a logit ``goal_bonus`` above the rest,
+    so π_U proposes the goal, like the MLP with its goal anchor.
+    """
+
+    def __init__(self, grid_shape: tuple[int, int], grid_origin: np.ndarray, cell_size: float, state_dim: int,
+                 hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 10.0):
+        super().__init__()
+        rows, cols = grid_shape
+        centres = np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1)
+        centres = np.asarray(grid_origin, np.float64) + (centres + 0.5) * cell_size  # (H, W, 2) world x, y
+        self.register_buffer("centres", torch.as_tensor(centres.reshape(-1, 2), dtype=torch.float32))
+        self.register_buffer("origin", torch.as_tensor(np.asarray(grid_origin, np.float32)))
+        self.grid_shape, self.state_dim, self.cell_size = (rows, cols), state_dim, float(cell_size)
+        self.iterations, self.gamma = iterations, gamma
+        self.head = nn.Sequential(nn.Conv2d(2, hidden, 1), nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
+                                  nn.Conv2d(hidden, 1, 1))
+        nn.init.uniform_(self.head[-1].weight, -1e-3, 1e-3)
+        nn.init.zeros_(self.head[-1].bias)
+        self.goal_bonus = nn.Parameter(torch.tensor(float(goal_bonus)))
+
+    def _cell_index(self, xy: torch.Tensor) -> torch.Tensor:
+        rows, cols = self.grid_shape
+        rc = torch.floor((xy - self.origin) / self.cell_size).long()
+        return rc[:, 0].clamp(0, rows - 1) * cols + rc[:, 1].clamp(0, cols - 1)
+
+    @torch.no_grad()
+    def maze_steps(self, free: torch.Tensor, sources: torch.Tensor) -> torch.Tensor:
+        """(B, H, W) maze steps from each row's source cell (flat index) over ``free`` cells, capped at
+        ``iterations``: the fixed planning layer."""
+        batch, rows, cols = free.shape
+        v = torch.zeros(batch, rows * cols)
+        v[torch.arange(batch), sources] = 1.0
+        v = v.reshape(batch, rows, cols)
+        for _ in range(self.iterations):
+            padded = F.pad(v, (1, 1, 1, 1))
+            neighbours = torch.stack([padded[:, :-2, 1:-1], padded[:, 2:, 1:-1], padded[:, 1:-1, :-2],
+                                      padded[:, 1:-1, 2:]]).amax(0)
+            v = torch.maximum(v, self.gamma * neighbours) * free
+        floor = self.gamma ** self.iterations
+        return torch.log(v.clamp_min(floor)) / math.log(self.gamma)
+
+    def forward(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-probabilities (B, H·W) of the cells and their points (B, H·W, 3) (the goal's cell: the
+        goal) for (B, D) raw higher-level inputs [state (gripper x, y, z first), cells, goal]."""
+        rows, cols = self.grid_shape
+        walls = raw[:, self.state_dim : self.state_dim + rows * cols].reshape(-1, rows, cols)
+        grip, goal = self._cell_index(raw[:, :2]), self._cell_index(raw[:, -3:-1])
+        rows_ = torch.arange(len(goal))
+        free = (1.0 - walls).reshape(-1, rows * cols)
+        free[rows_, goal] = 1.0  # a goal inside a wall is still where distances lead
+        steps = self.maze_steps(free.reshape(-1, rows, cols).repeat(2, 1, 1), torch.cat([grip, goal]))
+        features = torch.stack([steps[: len(grip)], steps[len(grip) :]], 1) / 10.0  # (B, 2, H, W)
+        logits = self.head(features).flatten(1) + self.goal_bonus * F.one_hot(goal, rows * cols)
+        logits = logits.masked_fill(free < 0.5, -1e4)
+        points = torch.cat([self.centres.expand(len(goal), -1, -1), raw[:, None, -1:].expand(-1, rows * cols, 1)], -1)
+        points = points.clone()
+        points[rows_, goal] = raw[:, -3:]
+        return torch.log_softmax(logits, -1), points
+
+
 class SubgoalPolicy(nn.Module):
     """π_U(g | s, g*) with g = low + (tanh(u) + 1)/2 · (high − low), u ~ N(μ, σ(s, g*)).
 
@@ -73,11 +146,12 @@ class SubgoalPolicy(nn.Module):
     """
 
     def __init__(self, input_dim: int, subgoal_low: np.ndarray, subgoal_high: np.ndarray, hidden: int, layers: int,
-                 init_log_std: float = 0.0, encoder: MazeEncoder | None = None):
+                 init_log_std: float = 0.0, encoder: MazeEncoder | None = None, planner: MazePlanner | None = None):
         super().__init__()
         # with an encoder, inputs are [normalised input (input_dim), raw input (input_dim)]; the MLP
         # sees the normalised one and the encoder's features of the raw one
-        self.encoder, self.input_dim = encoder, input_dim
+        # with a planner (the same two inputs), the mean is the planner's cell choice and the MLP gives log σ only
+        self.encoder, self.planner, self.input_dim = encoder, planner, input_dim
         low = torch.as_tensor(subgoal_low, dtype=torch.float32)
         high = torch.as_tensor(subgoal_high, dtype=torch.float32)
         self.register_buffer("low", low)
@@ -90,12 +164,27 @@ class SubgoalPolicy(nn.Module):
         nn.init.constant_(self.net[-1].bias[self.subgoal_dim :], init_log_std)
 
     def gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u)."""
+        """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u); with a
+        planner, the mixture's most probable component."""
+        if self.planner is not None:
+            log_p, means, log_std = self._cells(inputs)
+            return means.gather(-2, log_p.argmax(-1)[..., None, None].expand(*means.shape[:-2], 1, means.shape[-1]))[..., 0, :], log_std
         if self.encoder is not None:
             inputs = torch.cat([inputs[..., : self.input_dim], self.encoder(inputs[..., self.input_dim :])], -1)
         offset, log_std = self.net(inputs).chunk(2, dim=-1)
         mean = offset if anchor is None else self._unsquash(anchor, margin=1e-3) + offset
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def _cells(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """With a planner, π_U = Σ_c p_c · tanh-Gaussian(u; u_c, σ): log p (..., C), the cells' points
+        in u (..., C, G) and log σ (..., G) (the MLP's, shared by the components)."""
+        batch = inputs.shape[:-1]
+        flat = inputs.reshape(-1, inputs.shape[-1])
+        log_p, points = self.planner(flat[:, self.input_dim :])
+        _, log_std = self.net(flat[:, : self.input_dim]).chunk(2, dim=-1)
+        cells = log_p.shape[-1]
+        return (log_p.reshape(*batch, cells), self._unsquash(points, margin=1e-3).reshape(*batch, cells, -1),
+                log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).reshape(*batch, -1))
 
     def _unsquash(self, subgoal: torch.Tensor, margin: float) -> torch.Tensor:
         return torch.atanh(((subgoal - self.low) / self.half_range - 1).clamp(-1 + margin, 1 - margin))
@@ -103,22 +192,45 @@ class SubgoalPolicy(nn.Module):
     def _squash(self, u: torch.Tensor) -> torch.Tensor:
         return self.low + (torch.tanh(u) + 1) * self.half_range
 
+    @staticmethod
+    def _normal_log_density(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+        return (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=-1)
+
     def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1]."""
-        mean, log_std = self.gaussian(inputs, anchor)
         u = self._unsquash(subgoal, margin=1e-5)
-        gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
         # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
-        log_det = 2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)
-        return (gaussian - log_det).sum(dim=-1)
+        log_det = (2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)).sum(dim=-1)
+        if self.planner is not None:
+            log_p, means, log_std = self._cells(inputs)
+            return torch.logsumexp(log_p + self._normal_log_density(u[..., None, :], means, log_std[..., None, :]), -1) - log_det
+        mean, log_std = self.gaussian(inputs, anchor)
+        return self._normal_log_density(u, mean, log_std) - log_det
 
     def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False,
                widen: float = 0.0) -> torch.Tensor:
         """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy.
-        ``widen`` adds that many nats to log σ for this draw (an exploratory alternative)."""
-        mean, log_std = self.gaussian(inputs, anchor)
+        ``widen`` adds that many nats to log σ for this draw (an exploratory alternative); with a
+        planner it also divides the cells' logits by e^widen, and the cell is drawn (not
+        reparameterised: gradients reach σ, not the cell's choice)."""
+        if self.planner is not None and not deterministic:
+            log_p, means, log_std = self._cells(inputs)
+            cell = torch.distributions.Categorical(logits=log_p / math.exp(widen)).sample()
+            mean = means.gather(-2, cell[..., None, None].expand(*means.shape[:-2], 1, means.shape[-1]))[..., 0, :]
+        else:
+            mean, log_std = self.gaussian(inputs, anchor)
         u = mean if deterministic else mean + (log_std + widen).exp() * torch.randn_like(mean)
         return self._squash(u)
+
+    def kl(self, other: "SubgoalPolicy", inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
+        """KL(π_U ‖ other) per input row (``--dpo-kl``'s anchor term): Gaussian; with a planner, the
+        cells' categorical KL plus the spread's (the components' means are the same points)."""
+        if self.planner is None:
+            return gaussian_kl(*self.gaussian(inputs, anchor), *other.gaussian(inputs, anchor))
+        log_p, means, log_std = self._cells(inputs)
+        other_log_p, _, other_log_std = other._cells(inputs)
+        zero = torch.zeros_like(log_std)
+        return (log_p.exp() * (log_p - other_log_p)).sum(-1) + gaussian_kl(zero, log_std, zero, other_log_std)
 
 
 class RandomValue(nn.Module):

@@ -26,8 +26,8 @@ import torch
 from db import Segment, Store
 from trainer.config import LABEL_LEARNERS, PAIRLESS, ConfigError, TrainConfig
 from trainer.demos import DEMO_FILE, record_demo
-from trainer.higher import MazeEncoder, RandomValue, SubgoalPolicy
-from trainer.losses import dipper_loss, feasibility_loss, gaussian_kl, preference_logit
+from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SubgoalPolicy
+from trainer.losses import dipper_loss, feasibility_loss, preference_logit
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
 from trainer.status import write_status
@@ -242,11 +242,14 @@ class Trainer:
     def new_policy(self, input_dim: int) -> SubgoalPolicy:
         """π_U as ``--higher-hidden``, ``--higher-layers``, ``--higher-arch`` and ``--higher-init-log-std`` make it."""
         config, unwrapped = self.config, self.env.unwrapped
-        encoder = None
+        encoder = planner = None
+        grid = (unwrapped.maze.shape, unwrapped.grid_origin, unwrapped.cell_size, self.state_dim) if config.env == "maze" else None
         if config.higher_arch == "conv":
-            encoder = MazeEncoder(unwrapped.maze.shape, unwrapped.grid_origin, unwrapped.cell_size, self.state_dim)
+            encoder = MazeEncoder(*grid)
+        if config.higher_arch == "plan":
+            planner = MazePlanner(*grid)
         return SubgoalPolicy(input_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
-                             init_log_std=config.higher_init_log_std, encoder=encoder)
+                             init_log_std=config.higher_init_log_std, encoder=encoder, planner=planner)
 
     def _buffer(self, horizon: int, action_dim: int, sac: SACConfig, n_episodes: int | None = None) -> HERBuffer:
         goal_dim = self.subgoal_low.shape[0]
@@ -265,7 +268,7 @@ class Trainer:
     # -- acting -----------------------------------------------------------------------------------
     def higher_inputs(self, obs: np.ndarray | torch.Tensor, goal: np.ndarray | torch.Tensor) -> torch.Tensor:
         x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(goal, dtype=torch.float32)], -1)
-        if self.config.higher_arch == "conv":  # MazeEncoder reads the raw grid and positions beside
+        if self.config.higher_arch in ("conv", "plan"):  # MazeEncoder/MazePlanner read the raw grid and positions beside
             return torch.cat([self.higher_normalizer.normalize(x), x], -1)
         return self.higher_normalizer.normalize(x)
 
@@ -588,14 +591,12 @@ class Trainer:
         terms = {"dpo": dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], preference,
                                     self.config.alpha, self.signed_lam(),
                                     *((None, None) if ref is None else (ref[:, 0], ref[:, 1])))}
-        mean, log_std = self.policy.gaussian(f["inputs"], f["anchor"])
+        _, log_std = self.policy.gaussian(f["inputs"], f["anchor"])
         if self.config.algo == "dipper-reparam":
             resampled = self.policy.sample(f["inputs"], f["anchor"]).reshape(-1, self.subgoal_low.shape[0])
             terms["feasibility"] = feasibility_loss(self.lower.value(f["flat_obs"], resampled), self.lam)
-        if self.anchor_policy is not None:
-            with torch.no_grad():
-                anchor_mean, anchor_log_std = self.anchor_policy.gaussian(f["inputs"], f["anchor"])
-            terms["kl"] = self.config.dpo_kl * gaussian_kl(mean, log_std, anchor_mean, anchor_log_std).mean()
+        if self.anchor_policy is not None:  # the anchor's parameters take no gradient
+            terms["kl"] = self.config.dpo_kl * self.policy.kl(self.anchor_policy, f["inputs"], f["anchor"]).mean()
         params = list(self.policy.parameters())
         grads = {name: torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
                  for name, term in terms.items()}
