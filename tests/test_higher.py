@@ -162,14 +162,17 @@ def test_maze_planner_counts_maze_steps_as_bfs_does_and_never_proposes_a_wall():
             assert float(log_p[0, walls].exp().sum()) < 1e-6
             if cell == free:
                 np.testing.assert_allclose(mode[:2], maze.cell_center(divmod(free, cols)), atol=1e-4)
-                # the density at the mode: the one component's tanh-Gaussian peak
-                u = policy._unsquash(torch.as_tensor(mode)[None], 1e-5)
-                log_det = (2 * (np.log(2) - u - torch.nn.functional.softplus(-2 * u)) + torch.log(policy.half_range)).sum()
-                _, log_std = policy.gaussian(inputs)
-                peak = (-log_std - 0.5 * np.log(2 * np.pi)).sum() - log_det
-                torch.testing.assert_close(density[0], peak, atol=1e-3, rtol=0)
+                torch.testing.assert_close(density[0], log_p[0, free])
             else:  # every free cell alike
                 np.testing.assert_allclose(log_p[0, ~walls].exp().numpy(), 1 / (~walls).sum(), rtol=1e-4)
+    # log π_U of a point: its nearest free cell's log p, a point inside a wall included
+    wall_cell = next((r, c) for r in range(1, rows - 1) for c in range(1, cols - 1) if maze.maze[r, c]
+                     and maze.maze[r, c + 1] == 0 and maze.maze[r, c - 1] == 1)
+    nearest = wall_cell[0] * cols + wall_cell[1] + 1
+    inside = maze.cell_center(wall_cell) + np.array([0.0, 0.4 * maze.cell_size])  # in the wall, near its free side
+    subgoal = torch.as_tensor(np.array([*inside, obs["desired_goal"][2]]), dtype=torch.float32)[None]
+    log_p, _ = planner(raw)
+    torch.testing.assert_close(policy.log_prob(inputs, subgoal)[0], log_p[0, nearest])
     env.close()
 
 

@@ -106,6 +106,9 @@ class TrainConfig:
     gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP) or plan (maze
     only: a choice among the free cells from their maze steps to the gripper and to the goal,
     ``trainer.higher.MazePlanner``; the MLP gives log σ)"""
+    higher_goal_bonus: float = 3.0
+    """--higher-arch plan: the goal cell's logit above the other cells' at the start (the mode is the
+    goal whatever it is; 3 draws the goal's cell about 1 time in 4 and another free cell otherwise)"""
     higher_init_log_std: float = -1.0
     """π_U's log σ at the start (pre-tanh): 0 spreads the first subgoals over most of the box, −1.5
     keeps them within a few cm of the anchor"""

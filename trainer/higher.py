@@ -74,8 +74,8 @@ class MazePlanner(nn.Module):
     no parameters and reads only the observation (the grid, the gripper's and the goal's positions).
     What π_U learns is which cell to propose: a per-cell network (1×1 convolutions, so one rule for
     every cell of every maze) turns [d to the gripper, d to the goal] into a logit; walls are never
-    proposed; the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a mixture over
-    the cells' points. At initialisation the goal's cell has a logit ``goal_bonus`` above the rest,
+    proposed; the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a categorical
+    over the cells' points. At initialisation the goal's cell has a logit ``goal_bonus`` above the rest,
     so π_U proposes the goal, like the MLP with its goal anchor.
     """
 
@@ -112,7 +112,9 @@ class MazePlanner(nn.Module):
             padded = F.pad(v, (1, 1, 1, 1))
             neighbours = torch.stack([padded[:, :-2, 1:-1], padded[:, 2:, 1:-1], padded[:, 1:-1, :-2],
                                       padded[:, 1:-1, 2:]]).amax(0)
-            v = torch.maximum(v, self.gamma * neighbours) * free
+            v, before = torch.maximum(v, self.gamma * neighbours) * free, v
+            if torch.equal(v, before):  # every reachable cell reached
+                break
         floor = self.gamma ** self.iterations
         return torch.log(v.clamp_min(floor)) / math.log(self.gamma)
 
@@ -150,13 +152,16 @@ class SubgoalPolicy(nn.Module):
         super().__init__()
         # with an encoder, inputs are [normalised input (input_dim), raw input (input_dim)]; the MLP
         # sees the normalised one and the encoder's features of the raw one
-        # with a planner (the same two inputs), the mean is the planner's cell choice and the MLP gives log σ only
+        # with a planner (the same two inputs), π_U is a mixture over the planner's cells and has no MLP
         self.encoder, self.planner, self.input_dim = encoder, planner, input_dim
         low = torch.as_tensor(subgoal_low, dtype=torch.float32)
         high = torch.as_tensor(subgoal_high, dtype=torch.float32)
         self.register_buffer("low", low)
         self.register_buffer("half_range", (high - low) / 2)
         self.subgoal_dim = int(low.shape[0])
+        if planner is not None:  # the cells are the exploration; a fixed σ in u only jitters the drawn cell's point
+            self.register_buffer("log_std", torch.full((self.subgoal_dim,), float(init_log_std)))
+            return
         self.net = mlp(input_dim + (encoder.out_dim if encoder else 0), 2 * self.subgoal_dim, hidden, layers)
         # a near-zero last layer: the first subgoals are the anchor (or the box centre) with σ = e^init_log_std in u
         nn.init.uniform_(self.net[-1].weight, -1e-3, 1e-3)
@@ -167,8 +172,8 @@ class SubgoalPolicy(nn.Module):
         """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u); with a
         planner, the mixture's most probable component."""
         if self.planner is not None:
-            log_p, means, log_std = self._cells(inputs)
-            return means.gather(-2, log_p.argmax(-1)[..., None, None].expand(*means.shape[:-2], 1, means.shape[-1]))[..., 0, :], log_std
+            log_p, points, log_std = self._cells(inputs)
+            return self._unsquash(self._pick(points, log_p.argmax(-1)), margin=1e-3), log_std
         if self.encoder is not None:
             inputs = torch.cat([inputs[..., : self.input_dim], self.encoder(inputs[..., self.input_dim :])], -1)
         offset, log_std = self.net(inputs).chunk(2, dim=-1)
@@ -176,15 +181,17 @@ class SubgoalPolicy(nn.Module):
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def _cells(self, inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """With a planner, π_U = Σ_c p_c · tanh-Gaussian(u; u_c, σ): log p (..., C), the cells' points
-        in u (..., C, G) and log σ (..., G) (the MLP's, shared by the components)."""
+        """With a planner, π_U is a categorical over the free cells: log p (..., C), the cells'
+        points (..., C, G) and log σ (..., G) of the jitter a draw adds in u (fixed)."""
         batch = inputs.shape[:-1]
         flat = inputs.reshape(-1, inputs.shape[-1])
         log_p, points = self.planner(flat[:, self.input_dim :])
-        _, log_std = self.net(flat[:, : self.input_dim]).chunk(2, dim=-1)
         cells = log_p.shape[-1]
-        return (log_p.reshape(*batch, cells), self._unsquash(points, margin=1e-3).reshape(*batch, cells, -1),
-                log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).reshape(*batch, -1))
+        return (log_p.reshape(*batch, cells), points.reshape(*batch, cells, -1),
+                self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).expand(*batch, -1))
+
+    def _pick(self, points: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+        return points.gather(-2, cell[..., None, None].expand(*points.shape[:-2], 1, points.shape[-1]))[..., 0, :]
 
     def _unsquash(self, subgoal: torch.Tensor, margin: float) -> torch.Tensor:
         return torch.atanh(((subgoal - self.low) / self.half_range - 1).clamp(-1 + margin, 1 - margin))
@@ -197,13 +204,18 @@ class SubgoalPolicy(nn.Module):
         return (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=-1)
 
     def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
-        """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1]."""
+        """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1].
+
+        With a planner: log p of the free cell whose point is nearest g in x, y (π_U discretised
+        into those cells' regions, so a subgoal anywhere, a wall included, counts for one cell and
+        eq. 15's Δlog π_U is the difference of two cells' logits)."""
+        if self.planner is not None:
+            log_p, points, _ = self._cells(inputs)
+            gap = (points[..., :2] - subgoal[..., None, :2]).norm(dim=-1).masked_fill(log_p < -1e3, float("inf"))
+            return log_p.gather(-1, gap.argmin(-1, keepdim=True))[..., 0]
         u = self._unsquash(subgoal, margin=1e-5)
         # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
         log_det = (2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)).sum(dim=-1)
-        if self.planner is not None:
-            log_p, means, log_std = self._cells(inputs)
-            return torch.logsumexp(log_p + self._normal_log_density(u[..., None, :], means, log_std[..., None, :]), -1) - log_det
         mean, log_std = self.gaussian(inputs, anchor)
         return self._normal_log_density(u, mean, log_std) - log_det
 
@@ -212,11 +224,11 @@ class SubgoalPolicy(nn.Module):
         """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy.
         ``widen`` adds that many nats to log σ for this draw (an exploratory alternative); with a
         planner it also divides the cells' logits by e^widen, and the cell is drawn (not
-        reparameterised: gradients reach σ, not the cell's choice)."""
+        reparameterised: no gradient reaches the choice) and jittered by the fixed σ in u."""
         if self.planner is not None and not deterministic:
-            log_p, means, log_std = self._cells(inputs)
+            log_p, points, log_std = self._cells(inputs)
             cell = torch.distributions.Categorical(logits=log_p / math.exp(widen)).sample()
-            mean = means.gather(-2, cell[..., None, None].expand(*means.shape[:-2], 1, means.shape[-1]))[..., 0, :]
+            mean = self._unsquash(self._pick(points, cell), margin=1e-3)
         else:
             mean, log_std = self.gaussian(inputs, anchor)
         u = mean if deterministic else mean + (log_std + widen).exp() * torch.randn_like(mean)
@@ -224,13 +236,11 @@ class SubgoalPolicy(nn.Module):
 
     def kl(self, other: "SubgoalPolicy", inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """KL(π_U ‖ other) per input row (``--dpo-kl``'s anchor term): Gaussian; with a planner, the
-        cells' categorical KL plus the spread's (the components' means are the same points)."""
+        cells' categorical KL."""
         if self.planner is None:
             return gaussian_kl(*self.gaussian(inputs, anchor), *other.gaussian(inputs, anchor))
-        log_p, means, log_std = self._cells(inputs)
-        other_log_p, _, other_log_std = other._cells(inputs)
-        zero = torch.zeros_like(log_std)
-        return (log_p.exp() * (log_p - other_log_p)).sum(-1) + gaussian_kl(zero, log_std, zero, other_log_std)
+        log_p, other_log_p = self._cells(inputs)[0], other._cells(inputs)[0]
+        return (log_p.exp() * (log_p - other_log_p)).sum(-1)
 
 
 class RandomValue(nn.Module):

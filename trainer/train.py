@@ -247,7 +247,7 @@ class Trainer:
         if config.higher_arch == "conv":
             encoder = MazeEncoder(*grid)
         if config.higher_arch == "plan":
-            planner = MazePlanner(*grid)
+            planner = MazePlanner(*grid, goal_bonus=config.higher_goal_bonus)
         return SubgoalPolicy(input_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
                              init_log_std=config.higher_init_log_std, encoder=encoder, planner=planner)
 
