@@ -94,29 +94,6 @@ def test_maze_encoder_draws_gripper_and_goal_where_they_are_and_sees_walls():
     env.close()
 
 
-def test_conv_policy_trains_from_labels_and_starts_at_the_goal(tmp_path):
-    from db import Store
-    from trainer.config import ConfigError, TrainConfig
-    from trainer.sac import SACConfig
-    from trainer.train import Trainer
-
-    config = TrainConfig(algo="dipper", run_dir=str(tmp_path), higher_arch="conv", pairing="branch", holdout_share=0.0,
-                         lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
-                         higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1)
-    trainer = Trainer(config, Store.for_run(tmp_path))
-    obs = trainer.env.reset(seed=5)[0]
-    subgoal, _, _ = trainer.propose_subgoal(obs, explore=False)
-    np.testing.assert_allclose(subgoal, np.clip(obs["desired_goal"], trainer.subgoal_low, trainer.subgoal_high), atol=2e-3)
-    conv_before = [p.detach().clone() for p in trainer.policy.encoder.parameters()]
-    for _ in range(2):
-        trainer.train_episode()
-    assert trainer.dpo_updates > 0
-    assert any(not torch.equal(a, b) for a, b in zip(conv_before, trainer.policy.encoder.parameters()))
-    trainer.store.close()
-    with pytest.raises(ConfigError, match="--higher-arch conv reads the maze grid"):
-        TrainConfig(env="push", higher_arch="conv").validate()
-
-
 def test_maze_planner_counts_maze_steps_as_bfs_does_and_never_proposes_a_wall():
     """``--higher-arch plan``: the fixed planning layer's steps from the goal are the maze's BFS
     steps (``goal_field``) on every reached cell; π_U starts at the goal (its mode, and nearly all
@@ -176,24 +153,56 @@ def test_maze_planner_counts_maze_steps_as_bfs_does_and_never_proposes_a_wall():
     env.close()
 
 
-def test_plan_policy_trains_from_labels_and_starts_at_the_goal(tmp_path):
+@pytest.mark.parametrize("arch, part", [("conv", "encoder"), ("plan", "planner")])
+def test_maze_policy_trains_from_labels_and_starts_at_the_goal(tmp_path, arch, part):
+    """``--higher-arch conv`` and ``plan``: π_U first proposes the goal, DPO moves the maze part's
+    weights (the conv encoder's, the planner's head), and other tasks refuse them."""
     from db import Store
     from trainer.config import ConfigError, TrainConfig
     from trainer.sac import SACConfig
     from trainer.train import Trainer
 
-    config = TrainConfig(algo="dipper", run_dir=str(tmp_path), higher_arch="plan", pairing="branch", holdout_share=0.0,
+    config = TrainConfig(algo="dipper", run_dir=str(tmp_path), higher_arch=arch, pairing="branch", holdout_share=0.0,
                          lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
                          higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1)
     trainer = Trainer(config, Store.for_run(tmp_path))
     obs = trainer.env.reset(seed=5)[0]
     subgoal, _, _ = trainer.propose_subgoal(obs, explore=False)
     np.testing.assert_allclose(subgoal, np.clip(obs["desired_goal"], trainer.subgoal_low, trainer.subgoal_high), atol=2e-3)
-    head_before = [p.detach().clone() for p in trainer.policy.planner.parameters()]
+    before = [p.detach().clone() for p in getattr(trainer.policy, part).parameters()]
     for _ in range(2):
         trainer.train_episode()
     assert trainer.dpo_updates > 0
-    assert any(not torch.equal(a, b) for a, b in zip(head_before, trainer.policy.planner.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(before, getattr(trainer.policy, part).parameters()))
     trainer.store.close()
-    with pytest.raises(ConfigError, match="--higher-arch plan reads the maze grid"):
-        TrainConfig(env="push", higher_arch="plan").validate()
+    with pytest.raises(ConfigError, match=f"--higher-arch {arch} reads the maze grid"):
+        TrainConfig(env="push", higher_arch=arch).validate()
+
+
+def test_plan_policy_kl_is_the_cells_categorical_kl_and_reparam_is_refused():
+    import copy
+
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.higher import MazePlanner
+    from trainer.tasks import TASKS
+
+    env = TASKS["maze"].make()
+    maze = env.unwrapped
+    rows, cols = maze.maze.shape
+    obs, _ = env.reset(seed=2)
+    raw = torch.as_tensor(np.concatenate([obs["observation"], obs["desired_goal"]]), dtype=torch.float32)[None]
+    inputs = torch.cat([raw, raw], -1)
+    torch.manual_seed(0)
+    policy = SubgoalPolicy(raw.shape[-1], maze.subgoal_low, maze.subgoal_high, hidden=16, layers=1, init_log_std=-3.0,
+                           planner=MazePlanner(maze.maze.shape, maze.grid_origin, maze.cell_size, state_dim=3))
+    other = copy.deepcopy(policy)
+    assert float(policy.kl(other, inputs).detach()[0]) == pytest.approx(0.0, abs=1e-6)
+    with torch.no_grad():
+        other.planner.goal_bonus.fill_(0.0)
+    log_p, log_q = policy.planner(raw)[0][0].detach(), other.planner(raw)[0][0].detach()
+    expected = float((log_p.exp() * (log_p - log_q)).sum())
+    assert expected > 0.1
+    assert float(policy.kl(other, inputs).detach()[0]) == pytest.approx(expected, rel=1e-5)
+    env.close()
+    with pytest.raises(ConfigError, match="dipper-reparam"):
+        TrainConfig(env="maze", higher_arch="plan", algo="dipper-reparam").validate()
