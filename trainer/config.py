@@ -105,7 +105,7 @@ class TrainConfig:
     """π_U's network: mlp (A.2.1), conv (maze only: 3×3 convolutions over the maze grid with the
     gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP) or plan (maze
     only: a choice among the free cells from their maze steps to the gripper and to the goal,
-    ``trainer.higher.MazePlanner``; the MLP gives log σ)"""
+    ``trainer.higher.MazePlanner``; π_U is a categorical over those cells, with no MLP)"""
     higher_goal_bonus: float = 3.0
     """--higher-arch plan: the goal cell's logit above the other cells' at the start (the mode is the
     goal whatever it is; 3 draws the goal's cell about 1 time in 4 and another free cell otherwise)"""

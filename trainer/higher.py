@@ -80,7 +80,7 @@ class MazePlanner(nn.Module):
     """
 
     def __init__(self, grid_shape: tuple[int, int], grid_origin: np.ndarray, cell_size: float, state_dim: int,
-                 hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 10.0):
+                 hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 3.0):
         super().__init__()
         rows, cols = grid_shape
         centres = np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1)
@@ -152,7 +152,7 @@ class SubgoalPolicy(nn.Module):
         super().__init__()
         # with an encoder, inputs are [normalised input (input_dim), raw input (input_dim)]; the MLP
         # sees the normalised one and the encoder's features of the raw one
-        # with a planner (the same two inputs), π_U is a mixture over the planner's cells and has no MLP
+        # with a planner (the same two inputs), π_U is a categorical over the planner's cells and has no MLP
         self.encoder, self.planner, self.input_dim = encoder, planner, input_dim
         low = torch.as_tensor(subgoal_low, dtype=torch.float32)
         high = torch.as_tensor(subgoal_high, dtype=torch.float32)
@@ -170,7 +170,7 @@ class SubgoalPolicy(nn.Module):
 
     def gaussian(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log std of the pre-tanh Gaussian over u (the subgoal is the squashed u); with a
-        planner, the mixture's most probable component."""
+        planner, the most probable cell's point (in u) and the draws' fixed jitter."""
         if self.planner is not None:
             log_p, points, log_std = self._cells(inputs)
             return self._unsquash(self._pick(points, log_p.argmax(-1)), margin=1e-3), log_std
@@ -199,10 +199,6 @@ class SubgoalPolicy(nn.Module):
     def _squash(self, u: torch.Tensor) -> torch.Tensor:
         return self.low + (torch.tanh(u) + 1) * self.half_range
 
-    @staticmethod
-    def _normal_log_density(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-        return (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=-1)
-
     def log_prob(self, inputs: torch.Tensor, subgoal: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """log π_U(g | s, g*) of given subgoals, summed over subgoal dimensions: shape inputs[:-1].
 
@@ -213,11 +209,12 @@ class SubgoalPolicy(nn.Module):
             log_p, points, _ = self._cells(inputs)
             gap = (points[..., :2] - subgoal[..., None, :2]).norm(dim=-1).masked_fill(log_p < -1e3, float("inf"))
             return log_p.gather(-1, gap.argmin(-1, keepdim=True))[..., 0]
-        u = self._unsquash(subgoal, margin=1e-5)
-        # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
-        log_det = (2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)).sum(dim=-1)
         mean, log_std = self.gaussian(inputs, anchor)
-        return self._normal_log_density(u, mean, log_std) - log_det
+        u = self._unsquash(subgoal, margin=1e-5)
+        gaussian = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+        # change of variables through tanh and the box scaling: log |dg/du| = log(1 − tanh²u) + log half_range
+        log_det = 2 * (math.log(2) - u - F.softplus(-2 * u)) + torch.log(self.half_range)
+        return (gaussian - log_det).sum(dim=-1)
 
     def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False,
                widen: float = 0.0) -> torch.Tensor:
