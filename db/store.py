@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import os
+import sqlite3
 import threading
 import time
 from collections.abc import Iterable, Sequence
@@ -94,6 +95,10 @@ def as_utc(moment: dt.datetime) -> dt.datetime:
     return moment.astimezone(dt.timezone.utc)
 
 
+SQLITE_TIMEOUT_S = 30.0
+"""How long a SQLite connection waits for another process's lock before it fails."""
+
+
 def database_url_for(run_dir: str | os.PathLike) -> str:
     """``DIPPER_DATABASE_URL`` if set, else a SQLite file in the run folder."""
     return os.environ.get("DIPPER_DATABASE_URL") or f"sqlite:///{Path(run_dir).resolve() / DATABASE_FILE}"
@@ -102,12 +107,24 @@ def database_url_for(run_dir: str | os.PathLike) -> str:
 def _make_engine(url: str) -> Engine:
     if not url.startswith("sqlite"):
         return create_engine(url, pool_pre_ping=True)
-    engine = create_engine(url, connect_args={"timeout": 30, "check_same_thread": False})
+    engine = create_engine(url, connect_args={"timeout": SQLITE_TIMEOUT_S, "check_same_thread": False})
 
     @event.listens_for(engine, "connect")
     def _sqlite_pragmas(dbapi_connection, _record) -> None:
         cursor = dbapi_connection.cursor()
-        cursor.execute("PRAGMA journal_mode=WAL")
+        # Switching a new file to WAL needs it to itself, and SQLite answers "database is locked" at
+        # once (no busy wait) while another process switches it: `dipper serve`'s trainer child and
+        # server open a new store together. WAL is kept in the file, so the first switch is the only one.
+        deadline = time.monotonic() + SQLITE_TIMEOUT_S
+        while True:
+            try:
+                if cursor.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                    cursor.execute("PRAGMA journal_mode=WAL")
+                break
+            except sqlite3.OperationalError as error:
+                if "locked" not in str(error) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
         cursor.execute("PRAGMA synchronous=FULL")
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.close()
