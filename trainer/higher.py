@@ -12,6 +12,7 @@ from torch import nn
 from trainer.losses import gaussian_kl
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 1.0
+WALL_LOGIT = -1e4  # MazePlanner's logit of a wall cell: no probability, and never a subgoal's cell
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int, layers: int) -> nn.Sequential:
@@ -130,9 +131,8 @@ class MazePlanner(nn.Module):
         steps = self.maze_steps(free.reshape(-1, rows, cols).repeat(2, 1, 1), torch.cat([grip, goal]))
         features = torch.stack([steps[: len(grip)], steps[len(grip) :]], 1) / 10.0  # (B, 2, H, W)
         logits = self.head(features).flatten(1) + self.goal_bonus * F.one_hot(goal, rows * cols)
-        logits = logits.masked_fill(free < 0.5, -1e4)
+        logits = logits.masked_fill(free < 0.5, WALL_LOGIT)
         points = torch.cat([self.centres.expand(len(goal), -1, -1), raw[:, None, -1:].expand(-1, rows * cols, 1)], -1)
-        points = points.clone()
         points[rows_, goal] = raw[:, -3:]
         return torch.log_softmax(logits, -1), points
 
@@ -207,7 +207,7 @@ class SubgoalPolicy(nn.Module):
         eq. 15's Δlog π_U is the difference of two cells' logits)."""
         if self.planner is not None:
             log_p, points, _ = self._cells(inputs)
-            gap = (points[..., :2] - subgoal[..., None, :2]).norm(dim=-1).masked_fill(log_p < -1e3, float("inf"))
+            gap = (points[..., :2] - subgoal[..., None, :2]).norm(dim=-1).masked_fill(log_p < WALL_LOGIT / 2, float("inf"))
             return log_p.gather(-1, gap.argmin(-1, keepdim=True))[..., 0]
         mean, log_std = self.gaussian(inputs, anchor)
         u = self._unsquash(subgoal, margin=1e-5)
