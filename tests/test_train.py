@@ -251,6 +251,25 @@ def test_branch_pairs_compare_two_subgoals_tried_from_one_state(tmp_path):
     trainer.store.close()
 
 
+def test_branch_against_mode_pairs_a_draw_with_what_pi_u_would_propose(tmp_path):
+    """--branch-against mode: at each branch step the episode goes on with π_U's mode (the subgoal
+    evaluation proposes there) and the branch is a draw; at every other step the episode draws."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, branch_against="mode"),
+                      Store.for_run(tmp_path))
+    obs = trainer.reset_env()
+    episode = trainer.twin_rollout(obs)
+    mode = lambda i: trainer.policy.sample(  # noqa: E731
+        trainer.higher_inputs(np.concatenate([episode.state[i * trainer.k], episode.context]), episode.desired_goal),
+        torch.as_tensor(episode.desired_goal), deterministic=True).detach().numpy()
+    branch_steps = {b.step for b in episode.branches}
+    assert len(branch_steps) == 3
+    for i in range(trainer.higher_steps):
+        assert np.allclose(episode.subgoals[i], mode(i), atol=1e-5) == (i in branch_steps)
+    for branch in episode.branches:
+        assert not np.allclose(branch.subgoal, episode.subgoals[branch.step], atol=1e-3)
+    trainer.store.close()
+
+
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_a_branch_starts_from_the_restored_state(tmp_path, noise, monkeypatch):
     """With π_U made deterministic and common noise, the branch chases the same subgoal with the same

@@ -24,6 +24,7 @@ CHOICES = {  # the flags that take one of a few words
     "subgoal_anchor": ANCHORS,
     "teacher": TEACHERS,
     "pairing": ("same-start", "random", "branch"),
+    "branch_against": ("draw", "mode"),
     "twin_noise": ("common", "independent"),
     "twin_explore": ("all", "one"),
     "dpo_reference": ("behaviour", "none"),
@@ -80,6 +81,11 @@ class TrainConfig:
     branch_widen: float = 0.0
     """branch pairing: nats added to π_U's log σ when the branch's subgoal is drawn, so a pair can
     compare π_U's own choice with a farther alternative (0: the same π_U)"""
+    branch_against: str = "draw"
+    """branch pairing: what the branch is compared with, the subgoal the episode goes on with at that
+    step: draw (another draw of π_U) or mode (π_U's most probable subgoal, the one evaluation
+    proposes; every other step still draws). With mode a label says whether a draw beats what π_U
+    would do now, so a won pair moves the mode itself"""
     twin_noise: str = "common"
     """same-start and branch pairing: common (both rollouts of a twin get the same primitive exploration noise,
     so they differ by π_U's subgoals) or independent"""

@@ -661,14 +661,19 @@ class Trainer:
         higher-level step j (the same in both, from the twin's seed), where each draws its own
         subgoal: up to j they are the same rollout, so the pair compares two subgoals proposed in
         one state s_j, where eq. 15's log Z(s_j) cancels exactly. With branch pairing, a DIPPER
-        variant's rollout branches at ``branches_per_episode`` higher-level steps drawn at random.
+        variant's rollout branches at ``branches_per_episode`` higher-level steps drawn at random
+        (with ``--branch-against mode`` it follows π_U's mode at those steps, the branch being the draw).
         A pairless algo (flat) rolls each reset out once, with no twin, branch or common noise."""
         if self.pairless:
             return self.run_episode(self.env, obs, explore=True)
         if self.config.pairing == "branch":
             learns = self.learns_from_labels  # the others learn nothing from labels: no branches
             steps = self.rng.choice(self.higher_steps, size=self.config.branches_per_episode, replace=False)
-            return self.run_episode(self.env, obs, explore=True, branch_steps=set(steps.tolist()) if learns else None)
+            branch_steps = set(steps.tolist()) if learns else None
+            drawn = None  # --branch-against mode: the episode's own subgoal at a branch step is π_U's mode
+            if branch_steps and self.config.branch_against == "mode":
+                drawn = set(range(self.higher_steps)) - branch_steps
+            return self.run_episode(self.env, obs, explore=True, explore_subgoals=drawn, branch_steps=branch_steps)
         explore_at = None
         if self.config.pairing == "same-start" and self.config.twin_explore == "one" and self.learns_from_labels:
             explore_at = {self.twin_seed % self.higher_steps}
