@@ -77,6 +77,21 @@ def bootstrap_interval(values: list[float], rng: np.random.Generator, resamples:
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+LABEL_TARGET = 0.5
+"""Label efficiency (issue 9): the labels a run had used when its success first reached this."""
+
+
+def labels_to_reach(curve: list[dict], target: float = LABEL_TARGET, window: int = 3) -> float:
+    """Labels used at the first eval point where the mean success of it and the ``window`` − 1
+    points before it reaches ``target`` (one eval point is only 10 episodes); NaN if never."""
+    rows = [row for row in curve if row["eval_success_rate"] == row["eval_success_rate"]]
+    success = np.array([row["eval_success_rate"] for row in rows])
+    for i in range(window - 1, len(rows)):
+        if success[i - window + 1 : i + 1].mean() >= target:
+            return rows[i]["labels"]
+    return float("nan")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="maze")
@@ -155,8 +170,9 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
     lines = [f"{args.env}, {args.minutes:g} min per cell, {args.jobs} cells at once, ≤ {args.label_budget} labels, "
              f"last checkpoint on {args.final_eval_episodes} held-out seeds; flags for all: "
              f"`{' '.join(args.extra) or '(defaults)'}`", "",
-             "| variant | seeds | success mean | 95 % bootstrap CI | per seed | env steps (mean) | labels (mean) | subgoal distance (m) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "| variant | seeds | success mean | 95 % bootstrap CI | per seed | env steps (mean) | labels (mean) | "
+             f"labels to {LABEL_TARGET:g} (per seed) | subgoal distance (m) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for variant in args.variants:
         rows = [r for r in results if r["variant"] == variant]
         if not rows:
@@ -165,7 +181,9 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
         low, high = bootstrap_interval(success, rng)
         lines.append(f"| {variant} | {len(rows)} | {np.mean(success):.3f} | [{low:.3f}, {high:.3f}] | "
                      f"{', '.join(f'{s:.2f}' for s in success)} | {np.mean([r['env_steps'] for r in rows]):,.0f} | "
-                     f"{np.mean([r['labels'] for r in rows]):,.0f} | {np.mean([r['subgoal_distance'] for r in rows]):.3f} |")
+                     f"{np.mean([r['labels'] for r in rows]):,.0f} | "
+                     f"{', '.join(format(labels_to_reach(r['curve']), '.0f') for r in rows)} | "
+                     f"{np.mean([r['subgoal_distance'] for r in rows]):.3f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -175,7 +193,7 @@ def plot(results: list[dict], path: Path, env: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (success_ax, accuracy_ax) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (success_ax, labels_ax, accuracy_ax) = plt.subplots(1, 3, figsize=(16, 4))
     for variant in dict.fromkeys(r["variant"] for r in results):
         curves = []
         for r in (r for r in results if r["variant"] == variant):
@@ -189,11 +207,18 @@ def plot(results: list[dict], path: Path, env: str) -> None:
         line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
         success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
         no_labels = variant.startswith(("hier", "flat", "oracle"))  # learners without a π_U trained on labels
+        for r in ([] if no_labels else (r for r in results if r["variant"] == variant)):  # label efficiency
+            rows = [row for row in r["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
+            labels_ax.plot([row["labels"] for row in rows], [row["eval_success_rate"] for row in rows],
+                           color=line.get_color(), alpha=0.6)
         for steps, _, acc_steps, accuracy in ([c for c in curves] if not no_labels else []):
             ok = ~np.isnan(accuracy)
             accuracy_ax.plot(acc_steps[ok], accuracy[ok], color=line.get_color(), alpha=0.6)
     success_ax.set(xlabel="env steps", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),
                    title=f"{env}: mean over seeds, band = min–max")
+    labels_ax.set(xlabel="labels used", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),
+                  title="success against labels, one line per seed")
+    labels_ax.axhline(LABEL_TARGET, color="grey", lw=0.5)
     accuracy_ax.set(xlabel="env steps", ylabel="held-out pair accuracy of π_U's implied preference", ylim=(0, 1),
                     title="one line per seed")
     accuracy_ax.axhline(0.5, color="grey", lw=0.5)

@@ -270,6 +270,38 @@ def test_branch_against_mode_pairs_a_draw_with_what_pi_u_would_propose(tmp_path)
     trainer.store.close()
 
 
+@pytest.mark.parametrize("selection", ["uniform", "uncertain"])
+def test_query_selection_sends_one_pair_in_query_ratio(tmp_path, selection):
+    """--query-ratio 3: of an episode's 3 branch pairs one is stored and labelled; with uncertain
+    selection it is the pair whose implied preference under π_U is nearest 0.5 (smallest |z|)."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, branches_per_episode=3,
+                           query_ratio=3, query_selection=selection), Store.for_run(tmp_path))
+    trainer.train_episode()  # a first episode, so π_U's higher-level normaliser has seen states
+    assert trainer.store.counts() == {"segments": 2, "pairs": 1, "labels": 1}
+    episode = trainer.twin_rollout(trainer.reset_env())
+    segments, branches = trainer.cut_segments(episode), trainer.branch_segments(episode)
+    own = {segment.start_step: segment for segment in segments}
+    candidates = [(own[b.start_step], b) for b in branches]
+    size = np.abs(trainer.candidate_logits(candidates))
+    assert len(np.unique(size.round(6))) == 3  # three different answers, so the pick is meaningful
+    trainer.collect_pairs(segments, branches)
+    assert trainer.store.counts()["pairs"] == 2
+    sent = trainer.store.segment(max(trainer.store.pair(2)))
+    picked = [i for i, (_, b) in enumerate(candidates) if np.allclose(b.subgoals, sent.subgoals)
+              or np.allclose(own[b.start_step].subgoals, sent.subgoals) and b.start_step == sent.start_step]
+    assert len(picked) == 1
+    if selection == "uncertain":
+        assert picked[0] == int(np.argmin(size))
+    trainer.store.close()
+
+
+def test_uncertain_selection_needs_a_pi_u_trained_on_labels():
+    with pytest.raises(Exception, match="query-selection uniform"):
+        TrainConfig(algo="hier", query_ratio=3, query_selection="uncertain").validate()
+    with pytest.raises(Exception, match="query-ratio"):
+        TrainConfig(query_ratio=0).validate()
+
+
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_a_branch_starts_from_the_restored_state(tmp_path, noise, monkeypatch):
     """With π_U made deterministic and common noise, the branch chases the same subgoal with the same

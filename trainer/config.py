@@ -25,6 +25,7 @@ CHOICES = {  # the flags that take one of a few words
     "teacher": TEACHERS,
     "pairing": ("same-start", "random", "branch"),
     "branch_against": ("draw", "mode"),
+    "query_selection": ("uniform", "uncertain"),
     "twin_noise": ("common", "independent"),
     "twin_explore": ("all", "one"),
     "dpo_reference": ("behaviour", "none"),
@@ -96,6 +97,13 @@ class TrainConfig:
     """random pairing: episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
     """random pairing: distinct pairs formed (and labelled by a scripted teacher) each feedback round"""
+    query_ratio: int = 1
+    """label efficiency: candidate pairs formed for each pair sent to be labelled (1: every pair
+    formed is sent; 3: one in three, so the labels last three times as long)"""
+    query_selection: str = "uniform"
+    """--query-ratio above 1: which candidate goes to the labellers: uniform (one at random) or
+    uncertain (active selection for DPO: the one whose implied preference σ(z) of eq. 15 under the
+    current π_U is nearest 0.5, |z| smallest; the others are dropped unsent)"""
     subgoal_anchor: str = "goal"
     """where the higher level's subgoals start from: goal (offsets from the desired goal g*),
     state (offsets from the achieved goal, as HIRO) or none (absolute points in the box)"""
@@ -182,7 +190,10 @@ class TrainConfig:
         for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
-        for name in ("feedback_every", "pairs_per_feedback", "higher_batch_size",
+        if self.query_selection == "uncertain" and self.algo not in LABEL_LEARNERS:
+            raise ConfigError(f"--query-selection uncertain ranks pairs by π_U's implied preference; --algo {self.algo} "
+                              "has no π_U trained on labels: use --query-selection uniform")
+        for name in ("feedback_every", "pairs_per_feedback", "higher_batch_size", "query_ratio",
                      "log_every", "checkpoint_every", "eval_episodes", "higher_hidden", "higher_layers"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")

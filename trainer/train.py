@@ -229,6 +229,7 @@ class Trainer:
         enough = next(n for n in range(2, 10**6) if n * (n - 1) // 2 >= config.pairs_per_feedback)
         self.candidates: deque[Segment] = deque(maxlen=max(window, enough))
         self.sent_keys: set[tuple[tuple[int, int], tuple[int, int]]] = set()
+        self.query_pool: list[tuple[Segment, Segment]] = []  # candidates of --query-ratio not yet decided
         # same-start pairing: the reset seed of the twin being rolled out and its first rollout's segments
         self.twin_seed: int | None = None
         self.twin_first: list[Segment] = []
@@ -433,9 +434,41 @@ class Trainer:
             behaviour_logp=None if self.config.algo == "hier" else behaviour_logp,
         )
 
+    def select_queries(self, pairs: list[tuple[Segment, Segment]]) -> list[tuple[Segment, Segment]]:
+        """Label efficiency (``--query-ratio`` C, ``--query-selection``): the candidate pairs wait in
+        a pool; each time it holds C of them, one is picked to be sent (at random, or the one whose
+        implied preference under the current π_U is nearest 0.5) and the other C − 1 are dropped.
+        With C = 1 every pair is sent."""
+        ratio = self.config.query_ratio
+        if ratio <= 1:
+            return pairs
+        self.query_pool.extend(pairs)
+        picks = len(self.query_pool) // ratio
+        if picks == 0:
+            return []
+        window, self.query_pool = self.query_pool[: picks * ratio], self.query_pool[picks * ratio :]
+        chosen = []
+        for start in range(0, len(window), ratio):
+            group = window[start : start + ratio]
+            if self.config.query_selection == "uncertain":
+                chosen.append(group[int(np.argmin(np.abs(self.candidate_logits(group))))])
+            else:
+                chosen.append(group[int(self.rng.integers(len(group)))])
+        return chosen
+
+    def candidate_logits(self, pairs: list[tuple[Segment, Segment]]) -> np.ndarray:
+        """z of eq. 15 (``implied_logits``) for unlabelled pairs: σ(z) is π_U's P(first preferred)."""
+        candidates = PreferenceDataset()
+        for first, second in pairs:
+            candidates.add(first, second, 0.5)
+        return self.implied_logits(candidates.batch(np.arange(len(candidates)))).numpy()
+
     def send_pairs(self, pairs: list[tuple[Segment, Segment]]) -> None:
-        """Store pairs (and their segments not stored yet); a scripted teacher labels them at once,
-        within its budget."""
+        """Store pairs (and their segments not stored yet), those ``select_queries`` keeps; a
+        scripted teacher labels them at once, within its budget."""
+        pairs = self.select_queries(pairs)
+        if not pairs:
+            return
         fresh = list({id(s): s for pair in pairs for s in pair if s.id is None}.values())
         self.store.add_segments(fresh)
         self.segment_cache.update({s.id: s for s in fresh})
