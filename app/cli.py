@@ -55,7 +55,8 @@ def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
     from trainer.train import train as run_training
 
     os.nice(TRAINER_NICENESS)
-    run_training(config, progress=False, on_episode=None if rollout_queue is None else RolloutPublisher(rollout_queue))
+    run_training(config, progress=False, on_episode=None if rollout_queue is None else RolloutPublisher(rollout_queue),
+                 own_run_dir=False)  # `dipper serve` holds the run folder's lock for it
 
 
 def _port_busy(host: str, port: int) -> str | None:
@@ -112,6 +113,17 @@ def serve(
         viser_port: port of the 3-D research view (viser): live rollouts, pairs in 3-D.
         undo_seconds: how long after answering an annotator may undo the answer (0: never).
     """
+    from trainer.run_lock import hold_run_dir
+    from trainer.train import prepare_run_dir
+
+    config.validate()
+    run_dir, _ = prepare_run_dir(config)  # a bad folder fails here, before anything starts
+    config.run_dir = str(run_dir)
+    with hold_run_dir(run_dir, "dipper serve"):  # one owner per run folder; its trainer child runs under it
+        _serve(config, run_dir, host, port, viser_port, undo_seconds)
+
+
+def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port: int, undo_seconds: float) -> None:
     import dataclasses
     import multiprocessing
 
@@ -119,11 +131,7 @@ def serve(
 
     from app.main import create_app
     from app.settings import Settings, SettingsError
-    from trainer.train import prepare_run_dir
 
-    config.validate()
-    run_dir, _ = prepare_run_dir(config)  # a bad folder fails here, before anything starts
-    config.run_dir = str(run_dir)
     _check_port_free(host, port, "--port")
     try:
         settings = dataclasses.replace(Settings.from_env(run_dir=run_dir), undo_seconds=undo_seconds)

@@ -131,6 +131,53 @@ def test_serve_refuses_a_busy_port_and_a_foreign_run_folder(trained_run, tmp_pat
     assert folder_digest(trained_run) == before
 
 
+HOLD_LOCK = """
+import sys, time
+from trainer.run_lock import hold_run_dir
+with hold_run_dir(sys.argv[1], "dipper serve"):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_run_folder_has_one_owner(trained_run, tmp_path):
+    """While another process holds a run folder (as `dipper serve` does), `dipper train` and `dipper
+    serve` on it exit 2 naming that process, and change nothing; once the holder is killed
+    (kill -9: the kernel drops its lock), the folder can be trained again."""
+    import signal
+    import subprocess
+    import sys
+
+    from dipper_cli import ROOT
+
+    def hold(folder: Path) -> subprocess.Popen:
+        holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(folder)], cwd=ROOT, stdout=subprocess.PIPE,
+                                  text=True)
+        assert holder.stdout.readline().strip() == "held"
+        return holder
+
+    holder = hold(trained_run)
+    try:
+        before = folder_digest(trained_run)
+        same = ["--env", "maze", "--algo", "dipper", "--teacher", "scripted", "--steps", "900", "--seed", "3", *SMALL]
+        for command in (["train", *same], ["serve", "--port", "0", *same]):
+            result = dipper(*command, "--run-dir", str(trained_run))
+            assert result.returncode == 2, result.stderr
+            assert f"in use by `dipper serve` (pid {holder.pid}" in result.stderr
+            assert len(result.stderr.strip().splitlines()) == 1
+        assert folder_digest(trained_run) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    fresh = tmp_path / "fresh"
+    holder = hold(fresh)
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    result = dipper("train", "--env", "maze", "--steps", "225", "--run-dir", str(fresh), *SMALL)
+    assert result.returncode == 0, result.stderr
+    assert '"command": "dipper train"' in (fresh / "owner.lock").read_text()
+
+
 def test_serve_refuses_a_negative_undo_window(tmp_path):
     result = dipper("serve", "--run-dir", str(tmp_path / "fresh"), "--port", "0", "--undo-seconds", "-1")
     assert result.returncode == 2

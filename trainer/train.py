@@ -28,6 +28,7 @@ from trainer.config import LABEL_LEARNERS, PAIRLESS, ConfigError, TrainConfig
 from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
+from trainer.run_lock import hold_run_dir
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
 from trainer.tasks import TASKS
 from trainer.status import write_status
@@ -905,19 +906,27 @@ def prepare_run_dir(config: TrainConfig) -> tuple[Path, dict | None]:
 
 
 def train(config: TrainConfig, progress: bool = True,
-          on_episode: Callable[[Trainer, Episode], None] | None = None) -> Trainer:
+          on_episode: Callable[[Trainer, Episode], None] | None = None, own_run_dir: bool = True) -> Trainer:
     """Train until ``config.steps`` env steps or ``config.minutes`` of wall time, resuming from the
     run folder's checkpoint; ends with a checkpoint and an evaluation (``eval_episodes``) whose
     figures are the last row of metrics.csv. Scalars also go to TensorBoard in ``run_dir/tb``.
 
     ``on_episode(trainer, episode)`` is called after every training episode (``dipper serve`` sends
-    some of them to the 3-D view with it); it must return at once.
+    some of them to the 3-D view with it); it must return at once. The run folder's lock
+    (``trainer.run_lock``) is held throughout, unless ``own_run_dir`` is false (``dipper serve``'s
+    trainer child: the server holds it).
     """
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     config.validate()
     run_dir, checkpoint = prepare_run_dir(config)
     config.run_dir = str(run_dir)
+    with hold_run_dir(run_dir, "dipper train") if own_run_dir else contextlib.nullcontext():
+        return _train(config, run_dir, checkpoint, progress, on_episode)
+
+
+def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress: bool,
+           on_episode: Callable[[Trainer, Episode], None] | None) -> Trainer:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
     store = Store.for_run(run_dir)
     trainer = Trainer(config, store)
     trainer.status_dir = run_dir
