@@ -78,6 +78,21 @@ def _check_port_free(host: str, port: int, flag: str) -> None:
         raise ConfigError(f"cannot listen on {host}:{port} ({reason}); pick another with {flag}")
 
 
+def _host_names(host: str) -> tuple[str, ...]:
+    """The Host names a server bound to ``host`` is reached by: the address itself, or for a
+    wildcard address (0.0.0.0, ::) this machine's name and addresses."""
+    import socket
+
+    if host not in ("0.0.0.0", "::", ""):
+        return (host,)
+    name = socket.gethostname()
+    try:
+        addresses = socket.gethostbyname_ex(name)[2]
+    except OSError:
+        addresses = []
+    return (name, socket.getfqdn(), *addresses)
+
+
 def _start_view(env: str, host: str, port: int, run_dir: Path):
     """The 3-D research view on ``port``, or None (said on stdout) when it cannot start."""
     reason = _port_busy(host, port)
@@ -134,7 +149,9 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
 
     _check_port_free(host, port, "--port")
     try:
-        settings = dataclasses.replace(Settings.from_env(run_dir=run_dir), undo_seconds=undo_seconds)
+        settings = Settings.from_env(run_dir=run_dir)
+        settings = dataclasses.replace(settings, undo_seconds=undo_seconds,
+                                       allowed_hosts=settings.allowed_hosts + _host_names(host))
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None
     spawn = multiprocessing.get_context("spawn")

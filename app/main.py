@@ -24,6 +24,7 @@ from fastapi import FastAPI
 
 from app.api.errors import BodySizeLimit, install_error_handlers
 from app.api.routes import annotators, clips, events, health, labels, legend, pairs, segments, stats, viewer
+from app.api.security import OriginGuard
 from app.clip_worker import ClipWorker
 from app.frontend import mount_frontend
 from app.settings import Settings, SettingsError
@@ -100,6 +101,7 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
     app.state.viewer = None  # dipper serve sets its ResearchView here
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(OriginGuard, allowed_hosts=settings.allowed_hosts)  # outermost: Host and Origin first
     for module in (health, pairs, labels, segments, clips, stats, annotators, legend, events, viewer):
         app.include_router(module.router)
     mount_frontend(app)  # the labelling page at / and /static/

@@ -11,6 +11,7 @@
 | ``DIPPER_CLIP_DIR`` | ``run_dir/clips`` | folder of rendered clips, ``<segment_id>.mp4`` |
 | ``DIPPER_RENDER_CLIPS`` | ``1`` | run the clip worker (``app.clip_worker``); ``0`` serves only clips already rendered |
 | ``DIPPER_CLIPS_AHEAD`` | 4 | ready pairs whose clips the worker keeps rendered ahead of the annotators |
+| ``DIPPER_ALLOWED_HOSTS`` | (none) | host names the server answers to beside the loopback names, comma-separated (``app/api/security.py``; `dipper serve --host` adds its own) |
 
 When ``DIPPER_ADMIN_TOKEN`` is unset a token is generated with ``secrets.token_urlsafe`` and
 ``admin_token_generated`` is true, so ``dipper serve`` can print it once at start.
@@ -51,6 +52,7 @@ class Settings:
     clip_dir: Path | None = None  # None: run_dir / "clips"
     render_clips: bool = True  # run the clip worker in the app's lifespan (tests turn it off)
     clips_ahead: int = DEFAULT_CLIPS_AHEAD
+    allowed_hosts: tuple[str, ...] = ()  # Host names answered beside 127.0.0.1, localhost and ::1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "run_dir", Path(self.run_dir))
@@ -97,6 +99,11 @@ class Settings:
         if env.get("DIPPER_RENDER_CLIPS", "").strip():
             overrides["render_clips"] = _flag(env, "DIPPER_RENDER_CLIPS")
         overrides["clips_ahead"] = _number(env, "DIPPER_CLIPS_AHEAD", int, DEFAULT_CLIPS_AHEAD)
+        hosts = tuple(h.strip() for h in env.get("DIPPER_ALLOWED_HOSTS", "").split(",") if h.strip())
+        if any(c in h for h in hosts for c in "/ @"):
+            raise SettingsError(f"DIPPER_ALLOWED_HOSTS={env['DIPPER_ALLOWED_HOSTS']!r} must list bare host names "
+                                "joined by commas, like labels.example.org,192.168.1.20")
+        overrides["allowed_hosts"] = hosts
         return cls.for_run(folder, **overrides)
 
 

@@ -74,7 +74,7 @@ def app(settings, clock):
 def client(app) -> Iterator:
     from fastapi.testclient import TestClient
 
-    with TestClient(app) as test_client:  # raises any server-side exception in the test
+    with TestClient(app, base_url="http://127.0.0.1") as test_client:  # raises any server-side exception in the test
         yield test_client
     assert app.state.internal_errors == 0, "a request reached the last-resort 500 handler"
 

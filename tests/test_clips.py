@@ -144,7 +144,7 @@ def test_the_app_renders_ahead_and_on_demand(tmp_path, segment):
     labelled, ready, later = store.add_pairs([(c, d), (a, b), (c, d)])
     store.add_label(labelled, "scripted-teacher", "left")
     try:
-        with TestClient(app) as client:
+        with TestClient(app, base_url="http://127.0.0.1") as client:
             worker = app.state.clip_worker
             clip = settings.clip_dir
             # ahead=1: the oldest unlabelled pair is (a, b); the labelled one and `later` wait.
@@ -185,7 +185,7 @@ def test_without_rendering_a_missing_clip_is_a_404(tmp_path, segment):
     store = Store.for_run(tmp_path)
     try:
         (segment_id,) = store.add_segments([segment])
-        with TestClient(app) as client:
+        with TestClient(app, base_url="http://127.0.0.1") as client:
             assert app.state.clip_worker is None
             response = client.get(f"/api/clips/{segment_id}.mp4")
             assert response.status_code == 404 and "has no clip yet" in response.json()["detail"]

@@ -273,7 +273,7 @@ def test_the_api_shows_a_pair_in_the_view(trained, view):
     from app.settings import Settings
 
     app = create_app(Settings.for_run(trained["run_dir"], admin_token="t", render_clips=False))
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         assert client.get("/api/viewer").json() == {"running": False, "port": None, "mode": None, "pair_id": None}
         assert client.post("/api/viewer/pairs/1").status_code == 503
         app.state.viewer = view

@@ -139,7 +139,7 @@ class BodySizeLimit:
         declared = headers.get(b"content-length")
         if declared is not None:
             if not declared.strip().isdigit():
-                await self._refuse(send, status.HTTP_400_BAD_REQUEST,
+                await refuse(send, status.HTTP_400_BAD_REQUEST,
                                    f"Content-Length {declared.decode('latin-1')!r} is not a number of bytes")
                 return
             if int(declared) > self.max_bytes:
@@ -176,20 +176,22 @@ class BodySizeLimit:
         await self.app(scope, replay, send)
 
     async def _refuse_too_large(self, send: Send, what: str) -> None:
-        await self._refuse(
+        await refuse(
             send,
             status.HTTP_413_CONTENT_TOO_LARGE,
             f"the request body is too large ({what}; the limit is {self.max_bytes} bytes); "
             "a label is a small JSON object like {\"pair_id\": 1, \"annotator\": \"alice\", \"preference\": \"left\"}",
         )
 
-    @staticmethod
-    async def _refuse(send: Send, code: int, detail: str) -> None:
-        body = json.dumps({"detail": detail}).encode()
-        await send({
-            "type": "http.response.start",
-            "status": code,
-            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                        (b"connection", b"close")],
-        })
-        await send({"type": "http.response.body", "body": body})
+
+
+async def refuse(send: Send, code: int, detail: str) -> None:
+    """Answer a request from an ASGI middleware, before the app sees it: JSON ``{"detail": ...}``."""
+    body = json.dumps({"detail": detail}).encode()
+    await send({
+        "type": "http.response.start",
+        "status": code,
+        "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                    (b"connection", b"close")],
+    })
+    await send({"type": "http.response.body", "body": body})

@@ -42,7 +42,7 @@ def test_last_resort_handler_answers_json_500(app):
         raise RuntimeError("a bug")
 
     app.add_api_route("/api/boom", boom)
-    with TestClient(app, raise_server_exceptions=False) as client:
+    with TestClient(app, base_url="http://127.0.0.1", raise_server_exceptions=False) as client:
         response = client.get("/api/boom")
     assert response.status_code == 500
     assert response.headers["content-type"] == "application/json"

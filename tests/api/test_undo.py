@@ -169,7 +169,7 @@ def test_the_window_is_the_settings(tmp_path, clock, seed, undo_seconds, wait, c
 
     settings = Settings.for_run(tmp_path, admin_token=ADMIN_TOKEN, render_clips=False, undo_seconds=undo_seconds)
     assert dataclasses.asdict(settings)["undo_seconds"] == undo_seconds
-    with TestClient(create_app(settings, clock=clock)) as client:
+    with TestClient(create_app(settings, clock=clock), base_url="http://127.0.0.1") as client:
         _, (pair_id,) = seed(1)
         label_id = answer(client, pair_id)
         clock.advance(wait)
