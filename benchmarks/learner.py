@@ -20,6 +20,7 @@ reference, DPO steps on old labels without end).
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import shutil
 import subprocess
@@ -107,9 +108,17 @@ def main() -> None:
     parser.add_argument("--final-eval-episodes", type=int, default=100, help="held-out seeds for the final score")
     parser.add_argument("--eval-seed", type=int, default=77, help="`dipper eval --seed` of the final score")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learner")
+    parser.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
+                        help="train nothing: summarise and plot into --out the cells already scored in these "
+                             "earlier --out folders (their ENV.csv and run folders), e.g. one sweep run in two parts")
     parser.add_argument("extra", nargs="*", help="more `dipper train` flags for every cell, after --")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.collect:
+        results = collect(args.collect, args.env)
+        args.variants = list(dict.fromkeys(r["variant"] for r in results))
+        report(results, args)
+        return
 
     for variant in args.variants:
         variant_flags(variant)  # an unknown name stops here, before any cell runs
@@ -157,6 +166,27 @@ def main() -> None:
             cell["score"] = scoring.submit(score_run, cell["run_dir"], args.final_eval_episodes, args.eval_seed,
                                            wall, cell["peak"])
 
+    report(results, args)
+
+
+def collect(folders: list[Path], env: str) -> list[dict]:
+    """The scored cells of earlier runs of this script (``--collect``), with their curves."""
+    results = []
+    for folder in folders:
+        table = folder / f"{env}.csv"
+        if not table.exists():
+            raise SystemExit(f"{table} does not exist; pass --out folders of finished runs of this script (and --env)")
+        with table.open() as handle:
+            for row in csv.DictReader(handle):
+                cell = {k: (v if k in ("env", "variant") else float(v)) for k, v in row.items()}
+                cell["seed"] = int(cell["seed"])
+                cell["curve"] = read_curve(folder / cell_name(env, cell["variant"], cell["seed"]))
+                results.append(cell)
+    return results
+
+
+def report(results: list[dict], args: argparse.Namespace) -> None:
+    """ENV.csv, ENV_summary.md (printed) and ENV.png in --out."""
     write_csv(args.out / f"{args.env}.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])
     summary = summarise(results, args)
     (args.out / f"{args.env}_summary.md").write_text(summary)
