@@ -989,18 +989,26 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
     return trainer
 
 
-def evaluate_run(run_dir: Path, episodes: int, seed: int) -> dict:
-    """`dipper eval`: a run folder's checkpoint on ``episodes`` held-out seeds (``seed`` picks them)."""
+def load_run(run_dir: str | os.PathLike) -> Trainer:
+    """A run folder's trainer as its checkpoint left it (networks and counters; the replay stays on
+    disk), to evaluate or inspect; close ``trainer.store`` when done."""
     folder = Path(run_dir)
     if not (folder / CONFIG).exists() or not (folder / CHECKPOINT).exists():
         raise ConfigError(f"{folder} has no {CONFIG} and {CHECKPOINT}; run `dipper train --run-dir {folder}` first")
-    if episodes <= 0:
-        raise ConfigError(f"--episodes must be > 0; got {episodes}")
     state = load_checkpoint(folder / CHECKPOINT)
     config = TrainConfig.from_dict(state["config"])
     config.run_dir = str(folder)
     trainer = Trainer(config, Store.for_run(folder))
     trainer.load_state_dict(state)
+    return trainer
+
+
+def evaluate_run(run_dir: Path, episodes: int, seed: int) -> dict:
+    """`dipper eval`: a run folder's checkpoint on ``episodes`` held-out seeds (``seed`` picks them)."""
+    if episodes <= 0:
+        raise ConfigError(f"--episodes must be > 0; got {episodes}")
+    trainer = load_run(run_dir)
+    config = trainer.config
     result = trainer.evaluate(episodes, seed)
     labels = trainer.store.counts()["labels"]
     trainer.store.close()

@@ -1,0 +1,64 @@
+"""What a trained maze π_U proposes: its mode, step by step, on held-out mazes, beside the
+shortest-path oracle.
+
+For each run folder, the checkpoint's deterministic hierarchy (as `dipper eval` runs it) on
+``--episodes`` held-out mazes; at every higher-level step, the share of subgoals that are the goal
+itself (π_U never left its starting mode there), the share whose cell is nearer the goal by the
+maze than the gripper's cell (a step along a way round the walls), their mean distance to the
+oracle's waypoint (``--algo oracle``: 3 cells ahead on a shortest path), and the success rate.
+
+    python benchmarks/plan_modes.py benchmarks/results/r5/maze__dipper*__0 --episodes 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from trainer.train import EVAL_SEED_BASE, ORACLE_CELLS, load_run  # noqa: E402
+
+
+def modes(run_dir: Path, episodes: int, seed: int) -> dict:
+    trainer = load_run(run_dir)
+    if trainer.config.env != "maze":
+        raise SystemExit(f"{run_dir} is a {trainer.config.env} run; this script reads the maze's shortest paths")
+    env = trainer.task.make()
+    at_goal, toward, off_oracle, success = [], [], [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+        episode = trainer.run_episode(env, obs, explore=False)
+        maze = env.unwrapped
+        steps = maze.goal_steps()
+        for subgoal, gripper in zip(episode.subgoals, episode.achieved[:: trainer.k]):
+            cells = np.clip(maze.point_cell(np.stack([subgoal, gripper])), 0, np.array(steps.shape) - 1)
+            (s_sub, s_grip) = steps[tuple(cells.T)]
+            at_goal.append(float(np.linalg.norm(subgoal - episode.desired_goal) < 1e-3))
+            toward.append(float(0 <= s_sub < s_grip))
+            off_oracle.append(float(np.linalg.norm(subgoal[:2] - maze.waypoint(gripper, ORACLE_CELLS)[:2])))
+        success.append(float(episode.success))
+    env.close()
+    trainer.store.close()
+    return {"run": run_dir.name, "episodes": episodes, "success_rate": float(np.mean(success)),
+            "mode_is_goal": float(np.mean(at_goal)), "toward_goal": float(np.mean(toward)),
+            "distance_to_oracle_m": float(np.mean(off_oracle)), "subgoals": len(at_goal)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders of maze runs")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=77, help="held-out mazes, as `dipper eval --seed`")
+    args = parser.parse_args()
+    for run in args.runs:
+        print(json.dumps(modes(run, args.episodes, args.seed)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
