@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import Future
 
@@ -24,6 +25,8 @@ from db.models import LabelRow, PairRow
 log = logging.getLogger("dipper.db")
 
 MAX_BATCH = 1024  # labels per transaction at most (one INSERT ... VALUES of this many rows)
+RETRY_SECONDS = (0.1, 0.5, 2.0, 5.0)
+"""The writer's back-off between tries to reopen its connection after a failure (the last repeats)."""
 CHECKPOINT_SECONDS = 0.5
 """SQLite: how often a thread of its own copies the WAL back into the database (a PASSIVE checkpoint)."""
 SQLITE_AUTOCHECKPOINT_PAGES = 1000  # SQLite's default, restored on the writer's connection when it stops
@@ -40,6 +43,10 @@ class DuplicateLabelError(ValueError):
     """This annotator already labelled this pair."""
 
 
+class LabelStoreError(RuntimeError):
+    """The database failed while storing a label (gone, full, locked, ...): nothing of it was stored."""
+
+
 class LabelWriter:
     """The thread that owns label writes: ``submit(row)`` returns a future of the label id."""
 
@@ -54,6 +61,11 @@ class LabelWriter:
         self._start_lock = threading.Lock()
         self.commits = 0
         """Transactions committed so far (fewer than labels when requests came together)."""
+        self.failures = 0
+        """Times the writer's connection failed and was reopened (``_run``)."""
+        self.last_error: tuple[float, str] | None = None  # (time.monotonic(), what) of the last failure
+        self._in_flight: list[tuple[dict, Future]] = []  # the batch being stored
+        self._closing = False  # the batch being stored came with close()'s stop
 
     def submit(self, row: dict) -> Future:
         """Queue one label row (the labels table's columns but ``id``); the future gives its id, or
@@ -84,7 +96,35 @@ class LabelWriter:
                 self._checkpointer.join()
                 self._checkpointer = None
 
+    def alive(self) -> bool:
+        """Whether labels are being taken: the thread runs (or has not been needed yet)."""
+        thread = self._thread
+        return thread is None or thread.is_alive()
+
     def _run(self) -> None:
+        """Serve until ``close``, whatever fails: an exception outside ``_store``'s own handling
+        (opening the connection, a refusal's lookup, the connection's setup) fails only the batch in flight
+        with ``LabelStoreError``, is logged and counted, and the connection is reopened after a
+        back-off; labels queued meanwhile wait and are stored then."""
+        tries = 0
+        while True:
+            try:
+                self._connect_and_serve()
+                return
+            except Exception as exc:
+                log.exception("the label writer failed; reopening its connection")
+                self.failures += 1
+                self.last_error = (time.monotonic(), f"{type(exc).__name__}: {exc}")
+                failed, self._in_flight = self._in_flight, []
+                for _, done in failed:
+                    if not done.done():
+                        done.set_exception(LabelStoreError(f"the store failed while storing it ({exc})"))
+                if self._closing:  # close() asked for the stop with this batch: no reopening
+                    return
+                time.sleep(RETRY_SECONDS[min(tries, len(RETRY_SECONDS) - 1)])
+                tries += 1
+
+    def _connect_and_serve(self) -> None:
         sqlite = self._engine.dialect.name == "sqlite"
         with self._engine.connect() as connection:
             if sqlite:  # a commit never does a checkpoint's work (and its fsync of the database): _checkpoint does
@@ -106,13 +146,14 @@ class LabelWriter:
         frames a reader still uses), so the writer keeps committing meanwhile.
         Durability does not depend on it: a commit is on disk once its WAL frames are fsynced.
         """
-        with self._engine.connect() as connection:
-            while not self._stopping.wait(CHECKPOINT_SECONDS):
-                try:
-                    connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)").all()
-                    connection.commit()
-                except Exception:  # busy or gone: the next round tries again; a commit never waits on it
-                    log.debug("WAL checkpoint skipped", exc_info=True)
+        while not self._stopping.wait(CHECKPOINT_SECONDS):
+            try:
+                with self._engine.connect() as connection:
+                    while not self._stopping.wait(CHECKPOINT_SECONDS):
+                        connection.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)").all()
+                        connection.commit()
+            except Exception:  # busy or gone: the next round tries again (a new connection); commits never wait on it
+                log.debug("WAL checkpoint skipped", exc_info=True)
 
     def _serve(self, connection: Connection) -> None:
         while True:
@@ -122,8 +163,11 @@ class LabelWriter:
             if None in batch:
                 batch.remove(None)
                 stop = True
+            self._closing = stop  # a failure storing this batch must not lose the stop (``_run``)
             if batch:
+                self._in_flight = batch
                 self._store(connection, batch)
+                self._in_flight = []
             if stop:
                 return
 
@@ -141,11 +185,15 @@ class LabelWriter:
             return
         except Exception as exc:  # the database is gone, full or locked: nothing of this batch was stored
             log.exception("storing %d labels failed", len(batch))
+            self.last_error = (time.monotonic(), f"{type(exc).__name__}: {exc}")
             for _, done in batch:
-                done.set_exception(exc)
+                done.set_exception(LabelStoreError(f"the database refused the write ({exc})"))
             return
         self.commits += 1
-        self._on_commit(rows)
+        try:
+            self._on_commit(rows)
+        except Exception:  # the labels are committed all the same: acknowledge them
+            log.exception("after committing %d labels, on_commit failed", len(batch))
         for (_, done), label_id in zip(batch, ids):
             done.set_result(label_id)
 
@@ -159,4 +207,4 @@ class LabelWriter:
         return DuplicateLabelError(f"annotator {row['annotator']!r} already labelled pair {row['pair_id']}")
 
 
-__all__ = ["DuplicateLabelError", "LabelWriter", "UnknownPairError"]
+__all__ = ["DuplicateLabelError", "LabelStoreError", "LabelWriter", "UnknownPairError"]

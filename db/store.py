@@ -28,7 +28,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import sessionmaker
 from sqlalchemy.schema import CreateIndex, CreateTable
 
-from db.label_writer import LABELS, DuplicateLabelError, LabelWriter, UnknownPairError
+from db.label_writer import LABELS, DuplicateLabelError, LabelStoreError, LabelWriter, UnknownPairError
 from db.models import Base, PairRow, SegmentRow, utcnow
 from db.pair_queue import Lease, PairQueue
 from db.schemas import Segment, preference_probability
@@ -211,6 +211,17 @@ class Store:
     @classmethod
     def for_run(cls, run_dir: str | os.PathLike) -> "Store":
         return cls(database_url_for(run_dir))
+
+    def writer_health(self, recent_seconds: float = 60.0) -> str | None:
+        """None while labels are being stored; else what is wrong: the writer thread died, or its
+        last failure (the database refused a write, or its connection failed and was reopened) is
+        under ``recent_seconds`` old."""
+        if not self._writer.alive():
+            return "the label writer thread has stopped; restart the server"
+        error = self._writer.last_error
+        if error is not None and time.monotonic() - error[0] < recent_seconds:
+            return f"storing labels failed {time.monotonic() - error[0]:.0f} s ago: {error[1]}"
+        return None
 
     def close(self) -> None:
         """Commit the labels still queued, then close every connection."""
@@ -448,6 +459,7 @@ __all__ = [
     "AlreadyRetractedError",
     "DuplicateLabelError",
     "LabelRecord",
+    "LabelStoreError",
     "Lease",
     "NotYourLabelError",
     "RetractionError",

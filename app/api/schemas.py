@@ -24,7 +24,8 @@ class ErrorOut(BaseModel):
 
 
 class HealthOut(BaseModel):
-    status: Literal["ok"] = "ok"
+    status: Literal["ok", "degraded"] = "ok"
+    detail: str | None = Field(default=None, description="what is wrong, when degraded")
 
 
 class ClipRef(BaseModel):

@@ -1,13 +1,21 @@
-"""GET /api/health: the app is up (it answers without touching the store)."""
+"""GET /api/health: whether the server is up and storing labels (it answers without a query)."""
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Response, status
 
+from app.api.deps import StoreDep
 from app.api.schemas import HealthOut
 
 router = APIRouter(prefix="/api/health", tags=["health"])
 
 
-@router.get("", summary="Liveness check")
-def health() -> HealthOut:
-    """Always `{"status": "ok"}` while the server runs."""
-    return HealthOut()
+@router.get("", summary="Liveness check", response_model_exclude_none=True, responses={
+    status.HTTP_503_SERVICE_UNAVAILABLE: {"model": HealthOut, "description": "up, but labels are not being stored"},
+})
+def health(store: StoreDep, response: Response) -> HealthOut:
+    """`{"status": "ok"}` while the server runs and stores labels; 503 `{"status": "degraded",
+    "detail": ...}` when its label writer has stopped, or failed in the last minute."""
+    problem = store.writer_health()
+    if problem is None:
+        return HealthOut()
+    response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
+    return HealthOut(status="degraded", detail=problem)

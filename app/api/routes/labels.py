@@ -13,16 +13,21 @@ from app.api.schemas import MAX_ID, AnnotatorName, ErrorOut, LabelCreated, Label
 from db import (
     AlreadyRetractedError,
     DuplicateLabelError,
+    LabelStoreError,
     NotYourLabelError,
     Store,
     UndoTooLateError,
     UnknownLabelError,
     UnknownPairError,
 )
+from db.store import SQLITE_TIMEOUT_S
 
 router = APIRouter(prefix="/api/labels", tags=["labels"])
 
 EXPORT_PAGE = 1000  # labels read from the store per query while streaming the export
+LABEL_TIMEOUT_SECONDS = SQLITE_TIMEOUT_S + 15.0
+"""How long POST /api/labels waits for the writer's commit before answering 503: longer than a busy
+SQLite waits for its lock (``db.store.SQLITE_TIMEOUT_S``), so the store's own error comes first."""
 
 
 @router.post(
@@ -35,6 +40,7 @@ EXPORT_PAGE = 1000  # labels read from the store per query while streaming the e
         status.HTTP_409_CONFLICT: {"model": ErrorOut, "description": "this annotator already labelled this pair"},
         status.HTTP_413_CONTENT_TOO_LARGE: {"model": ErrorOut, "description": "body over the size limit"},
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing, empty or unknown fields"},
+        status.HTTP_503_SERVICE_UNAVAILABLE: {"model": ErrorOut, "description": "the store failed: nothing stored, retry"},
     },
 )
 async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCreated:
@@ -47,7 +53,7 @@ async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCrea
     """
     try:
         stored = store.submit_label(body.pair_id, body.annotator, body.preference, answered_at=now)
-        return LabelCreated(label_id=await asyncio.wrap_future(stored))
+        return LabelCreated(label_id=await asyncio.wait_for(asyncio.wrap_future(stored), LABEL_TIMEOUT_SECONDS))
     except UnknownPairError:
         raise HTTPException(
             status.HTTP_404_NOT_FOUND,
@@ -58,6 +64,18 @@ async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCrea
             status.HTTP_409_CONFLICT,
             f"{body.annotator!r} already labelled pair {body.pair_id}; the first answer is kept. "
             "Ask GET /api/pairs/next for a new pair",
+        ) from None
+    except LabelStoreError as exc:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            f"the label was not stored: {exc}; nothing was stored, send the same answer again in a moment "
+            "(GET /api/health says when the store is back)",
+        ) from None
+    except TimeoutError:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            f"the store did not confirm the label within {LABEL_TIMEOUT_SECONDS:g} s; it may still be stored: "
+            "send the same answer again (409 then means it was)",
         ) from None
 
 
