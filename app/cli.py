@@ -59,6 +59,80 @@ def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
                  own_run_dir=False)  # `dipper serve` holds the run folder's lock for it
 
 
+class TrainerSupervisor:
+    """`dipper serve`'s trainer process, restarted from its checkpoint whenever it dies.
+
+    A thread checks the process every ``CHECK_SECONDS``; a death (any exit but 0, ``kill -9``
+    included) is said on stderr and the trainer is started again after a back-off that grows with
+    each death in a row (``RESTART_SECONDS``); it resumes from the run folder's checkpoint, with
+    every label in the store. The web app keeps storing labels throughout; ``health()`` tells
+    ``/api/health`` that the trainer is down meanwhile.
+    """
+
+    CHECK_SECONDS = 0.5
+    RESTART_SECONDS = (1.0, 2.0, 5.0, 10.0, 30.0)  # after the 1st, 2nd, ... death in a row; the last repeats
+    HEALTHY_SECONDS = 120.0  # a trainer that ran this long resets the back-off
+
+    def __init__(self, make_process) -> None:
+        import threading
+
+        self._make = make_process
+        self.process = None
+        self.restarts = 0
+        self._down: tuple[float, int | None] | None = None  # (time.monotonic() of the death, exit code)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._watch, name="dipper-trainer-supervisor", daemon=True)
+
+    def start(self) -> None:
+        self._launch()
+        self._thread.start()
+
+    def _launch(self) -> None:
+        import time
+
+        self.process = self._make()
+        self.process.start()
+        self._started_at = time.monotonic()
+
+    def _watch(self) -> None:
+        import time
+
+        deaths = 0
+        while not self._stop.wait(self.CHECK_SECONDS):
+            process = self.process
+            if process.is_alive() or process.exitcode == 0:  # running, or trained to --steps: nothing to do
+                continue
+            process.join()
+            deaths = 1 if time.monotonic() - self._started_at > self.HEALTHY_SECONDS else deaths + 1
+            wait = self.RESTART_SECONDS[min(deaths, len(self.RESTART_SECONDS)) - 1]
+            self._down = (time.monotonic(), process.exitcode)
+            print(f"dipper: the trainer (pid {process.pid}) died with exit code {process.exitcode}; restarting it "
+                  f"from its checkpoint in {wait:g} s (labels are still stored meanwhile)", file=sys.stderr, flush=True)
+            if self._stop.wait(wait):
+                return
+            self._launch()
+            self.restarts += 1
+            self._down = None
+
+    def health(self) -> str | None:
+        """None while the trainer runs; else that it is down and since when."""
+        import time
+
+        down = self._down
+        if down is None:
+            return None
+        return (f"the trainer died (exit code {down[1]}) {time.monotonic() - down[0]:.0f} s ago and is being "
+                "restarted from its checkpoint; labels are still stored")
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        if self.process is not None:
+            self.process.terminate()
+            self.process.join(timeout=10)
+
+
 def _port_busy(host: str, port: int) -> str | None:
     """Why ``host:port`` cannot be listened on, or None when it can."""
     import socket
@@ -156,7 +230,8 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
         raise ConfigError(str(exc)) from None
     spawn = multiprocessing.get_context("spawn")
     rollout_queue = spawn.Queue(maxsize=ROLLOUT_QUEUE_SIZE)
-    trainer = spawn.Process(target=_train_in_background, args=(config, rollout_queue), daemon=True)
+    trainer = TrainerSupervisor(lambda: spawn.Process(target=_train_in_background, args=(config, rollout_queue),
+                                                      daemon=True))
     trainer.start()
     page = f"http://{host}:{port}/"
     print(f"dipper: labelling page {page}   API docs {page}docs   run folder {run_dir}", flush=True)
@@ -168,12 +243,12 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
         print(f"dipper: 3-D research view {view.url()} (the page's \"open in 3D\" shows a pair there)", flush=True)
     app = create_app(settings)
     app.state.viewer = view
+    app.state.trainer_health = trainer.health  # /api/health: degraded while the trainer is down
     try:
         # one worker process: the leases live in its memory (db/pair_queue.py); no access log per request
         uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
     finally:
-        trainer.terminate()
-        trainer.join(timeout=10)
+        trainer.stop()
         if view is not None:
             view.stop()
 

@@ -109,3 +109,38 @@ def test_serve_label_train_kill_and_resume(tmp_path):
         assert status["env_steps"] > 225  # continued from the checkpoint, not from zero
     finally:
         kill_all(server)
+
+
+def trainer_children(server: subprocess.Popen) -> list:
+    import psutil
+
+    return [child for child in psutil.Process(server.pid).children()
+            if "spawn_main" in " ".join(child.cmdline()) and child.status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.mark.slow
+def test_serve_restarts_a_dead_trainer_and_keeps_storing_labels(tmp_path):
+    """kill -9 of the trainer alone: the death is said on stderr, /api/health says degraded, labels
+    still get 201, and a new trainer process starts from the checkpoint; health is ok again."""
+    run_dir, port = tmp_path / "run", free_port()
+    server = start_serve(run_dir, port)
+    try:
+        (first,) = wait_for(lambda: trainer_children(server), 30, "the trainer process")
+        pair = wait_for(lambda: httpx.get(f"http://127.0.0.1:{port}/api/pairs/next", params={"annotator": "a"},
+                                          timeout=5).json() if stats(port)["pairs_ready"] else None, 90, "a pair")
+        wait_for(lambda: (run_dir / "checkpoint.pt").exists(), 60, "a checkpoint")
+        first.kill()
+        health = wait_for(lambda: (r := httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=5)).status_code == 503
+                          and r.json(), 10, "health to say degraded")
+        assert health["status"] == "degraded" and "trainer died" in health["detail"]
+        label = httpx.post(f"http://127.0.0.1:{port}/api/labels", timeout=10,
+                           json={"pair_id": pair["pair_id"], "annotator": "a", "preference": "left"})
+        assert label.status_code == 201  # the web app stores labels while the trainer is down
+        (second,) = wait_for(lambda: trainer_children(server), 30, "a new trainer process")
+        assert second.pid != first.pid
+        wait_for(lambda: httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=5).status_code == 200, 30,
+                 "health to be ok again")
+    finally:
+        kill_all(server)
+    output = server.stdout.read()
+    assert f"the trainer (pid {first.pid}) died with exit code -9" in output
