@@ -54,12 +54,14 @@ def _describe(error: dict) -> str:
         return f"preference must be one of {ALLOWED_PREFERENCES} (got {_short(got)})"
     if kind == "extra_forbidden":
         return f"unknown field {field!r}; the fields are pair_id, annotator and preference"
-    if kind == "string_too_short":
+    if kind in ("string_too_short", "too_short"):
         return f"{field} must not be empty"
-    if kind == "string_too_long":
+    if kind in ("string_too_long", "too_long"):
         return f"{field} must be at most {ctx.get('max_length', ANNOTATOR_MAX_LENGTH)} characters"
     if kind == "string_pattern_mismatch":
         return f"{field} must not contain control characters"
+    if kind == "value_error":  # a validator's own sentence (AnnotatorName: invisible characters)
+        return f"{field} {ctx.get('error', error.get('msg', 'is invalid'))}"
     if kind in ("int_type", "int_parsing", "int_from_float"):
         return f"{field} must be a whole number (got {_short(got)})"
     if kind in ("string_type",):

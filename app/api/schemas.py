@@ -3,18 +3,39 @@
 from __future__ import annotations
 
 import datetime as dt
+import unicodedata
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StringConstraints
 
 from db import PREFERENCES
 
 MAX_ID = 2**63 - 1  # largest id SQLite (and BIGINT) can hold; larger ones would overflow the driver
 ANNOTATOR_MAX_LENGTH = 128  # the labels table's annotator column
 
+INVISIBLE_CATEGORIES = ("Cf", "Co", "Cs")  # format (zero-width, bidi overrides), private use, surrogates
+
+
+def _nfkc(value: object) -> object:
+    """One spelling per name: "ａｌｉｃｅ" (full width) and "alice" are one annotator; spaces around it go."""
+    return unicodedata.normalize("NFKC", value).strip() if isinstance(value, str) else value
+
+
+def _visible(name: str) -> str:
+    bad = next((c for c in name if unicodedata.category(c) in INVISIBLE_CATEGORIES), None)
+    if bad is not None:
+        raise ValueError(f"must not contain invisible or formatting characters (U+{ord(bad):04X}, "
+                         f"{unicodedata.name(bad, 'unnamed')}); type the name in plain letters")
+    return name
+
+
 AnnotatorName = Annotated[
     str,
-    StringConstraints(strip_whitespace=True, min_length=1, max_length=ANNOTATOR_MAX_LENGTH, pattern=r"^[^\x00-\x1f\x7f]+$"),
+    BeforeValidator(_nfkc),
+    # C0 controls, DEL and C1 controls
+    StringConstraints(min_length=1, max_length=ANNOTATOR_MAX_LENGTH,
+                      pattern=r"^[^\x00-\x1f\x7f-\x9f]*$"),
+    AfterValidator(_visible),
 ]
 RowId = Annotated[int, Field(strict=True, ge=1, le=MAX_ID)]
 

@@ -117,12 +117,26 @@ def test_annotator_names_are_trimmed(client, seed):
     assert next_pair(client, "alice").json()["pair_id"] == pair_ids[0]  # the same annotator
 
 
+def test_annotator_names_are_nfkc_normalised(client, seed, store):
+    """Full-width "ａｌｉｃｅ" is "alice" (NFKC): one annotator, whichever way the name was typed."""
+    _, (pair_id, _) = seed(2)
+    assert next_pair(client, "ａｌｉｃｅ").json()["pair_id"] == pair_id
+    answer = client.post("/api/labels", json={"pair_id": pair_id, "annotator": "ａｌｉｃｅ", "preference": "left"})
+    assert answer.status_code == 201
+    assert [r.annotator for r in store.label_records()] == ["alice"]
+    again = client.post("/api/labels", json={"pair_id": pair_id, "annotator": "alice", "preference": "right"})
+    assert again.status_code == 409  # the same annotator answered already
+
+
 @pytest.mark.parametrize("query, message", [
     ({}, "'annotator' is required"),
     ({"annotator": ""}, "must not be empty"),
     ({"annotator": "   "}, "must not be empty"),
     ({"annotator": "x" * 129}, "at most 128 characters"),
     ({"annotator": "bad\nname"}, "control characters"),
+    ({"annotator": "bad\x85name"}, "control characters"),  # C1: NEXT LINE
+    ({"annotator": "ali\u200bce"}, "invisible or formatting characters (U+200B, ZERO WIDTH SPACE)"),
+    ({"annotator": "\u202eecila"}, "U+202E"),  # a right-to-left override
 ])
 def test_bad_annotator_is_422_and_leases_nothing(client, seed, db_rows, query, message):
     seed(1)
