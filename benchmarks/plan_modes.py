@@ -5,7 +5,8 @@ For each run folder, the checkpoint's deterministic hierarchy (as `dipper eval` 
 ``--episodes`` held-out mazes; at every higher-level step, the share of subgoals that are the goal
 itself (π_U never left its starting mode there), the share whose cell is nearer the goal by the
 maze than the gripper's cell (a step along a way round the walls), their mean distance to the
-oracle's waypoint (``--algo oracle``: 3 cells ahead on a shortest path), and the success rate.
+oracle's waypoint (``--algo oracle``: 3 cells ahead on a shortest path), and the success rate;
+with ``--oracle``, the success of the same primitive under the oracle's waypoints (its ceiling).
 
     python benchmarks/plan_modes.py benchmarks/results/r5/maze__dipper*__0 --episodes 50
 """
@@ -25,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 from trainer.train import EVAL_SEED_BASE, ORACLE_CELLS, load_run  # noqa: E402
 
 
-def modes(run_dir: Path, episodes: int, seed: int) -> dict:
+def modes(run_dir: Path, episodes: int, seed: int, oracle: bool = False) -> dict:
     trainer = load_run(run_dir)
     if trainer.config.env != "maze":
         raise SystemExit(f"{run_dir} is a {trainer.config.env} run; this script reads the maze's shortest paths")
@@ -44,10 +45,14 @@ def modes(run_dir: Path, episodes: int, seed: int) -> dict:
             off_oracle.append(float(np.linalg.norm(subgoal[:2] - maze.waypoint(gripper, ORACLE_CELLS)[:2])))
         success.append(float(episode.success))
     env.close()
+    result = {"run": run_dir.name, "episodes": episodes, "success_rate": float(np.mean(success)),
+              "mode_is_goal": float(np.mean(at_goal)), "toward_goal": float(np.mean(toward)),
+              "distance_to_oracle_m": float(np.mean(off_oracle)), "subgoals": len(at_goal)}
+    if oracle:  # the same primitive under the oracle's waypoints, on the same mazes: its ceiling
+        trainer.config.algo = "oracle"
+        result["oracle_success_rate"] = trainer.evaluate(episodes, seed)["success_rate"]
     trainer.store.close()
-    return {"run": run_dir.name, "episodes": episodes, "success_rate": float(np.mean(success)),
-            "mode_is_goal": float(np.mean(at_goal)), "toward_goal": float(np.mean(toward)),
-            "distance_to_oracle_m": float(np.mean(off_oracle)), "subgoals": len(at_goal)}
+    return result
 
 
 def main() -> None:
@@ -55,9 +60,11 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of maze runs")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--seed", type=int, default=77, help="held-out mazes, as `dipper eval --seed`")
+    parser.add_argument("--oracle", action="store_true",
+                        help="also score the run's primitive under the oracle's waypoints on the same mazes")
     args = parser.parse_args()
     for run in args.runs:
-        print(json.dumps(modes(run, args.episodes, args.seed)), flush=True)
+        print(json.dumps(modes(run, args.episodes, args.seed, args.oracle)), flush=True)
 
 
 if __name__ == "__main__":

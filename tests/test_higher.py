@@ -206,3 +206,34 @@ def test_plan_policy_kl_is_the_cells_categorical_kl_and_reparam_is_refused():
     env.close()
     with pytest.raises(ConfigError, match="dipper-reparam"):
         TrainConfig(env="maze", higher_arch="plan", algo="dipper-reparam").validate()
+
+
+def test_plan_straight_line_feature_tells_the_open_from_behind_a_wall():
+    """``--higher-plan-straight``: the cell network's third input is the gripper's straight-line
+    distance to each cell centre (in cells); it never exceeds the cell's maze steps (+ the gripper's
+    offset from its cell centre), and behind the maze's walls the maze steps exceed it by far."""
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.higher import MazePlanner
+    from trainer.tasks import TASKS
+
+    env = TASKS["maze"].make()
+    maze = env.unwrapped
+    rows, cols = maze.maze.shape
+    planner = MazePlanner(maze.maze.shape, maze.grid_origin, maze.cell_size, state_dim=3, straight_line=True)
+    seen = []
+    planner.head.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    obs, _ = env.reset(seed=4)
+    raw = torch.as_tensor(np.concatenate([obs["observation"], obs["desired_goal"]]), dtype=torch.float32)[None]
+    planner(raw)
+    features = seen[-1][0].numpy() * 10.0  # (3, H, W): maze steps to the gripper, to the goal, straight line
+    assert features.shape == (3, rows, cols)
+    centres = maze.cell_center(np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1))
+    expected = np.linalg.norm(centres - obs["observation"][:2], axis=-1) / maze.cell_size
+    np.testing.assert_allclose(features[2], expected, rtol=1e-4, atol=1e-4)
+    free = maze.maze == 0
+    steps, straight = features[0][free], features[2][free]
+    assert np.all(straight <= steps + 0.75)
+    assert (steps - straight).max() > 3  # some free cell lies well behind a wall
+    with pytest.raises(ConfigError, match="--higher-arch plan"):
+        TrainConfig(higher_plan_straight=True).validate()
+    env.close()

@@ -120,6 +120,10 @@ class TrainConfig:
     gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP) or plan (maze
     only: a choice among the free cells from their maze steps to the gripper and to the goal,
     ``trainer.higher.MazePlanner``; π_U is a categorical over those cells, with no MLP)"""
+    higher_plan_straight: bool = False
+    """--higher-arch plan: give the per-cell network the gripper's straight-line distance to each cell
+    beside its maze steps to the gripper and to the goal, so it can tell a cell in the open from one
+    behind a wall (the goal behind a wall is where a waypoint beats it)"""
     higher_goal_bonus: float = 3.0
     """--higher-arch plan: the goal cell's logit above the other cells' at the start (the mode is the
     goal whatever it is; 3 draws the goal's cell about 1 time in 4 and another free cell otherwise)"""
@@ -203,6 +207,9 @@ class TrainConfig:
         if self.higher_arch in ("conv", "plan") and self.env != "maze":
             raise ConfigError(f"--higher-arch {self.higher_arch} reads the maze grid; use --env maze or --higher-arch mlp "
                               f"(got {self.env!r})")
+        if self.higher_plan_straight and self.higher_arch != "plan":
+            raise ConfigError("--higher-plan-straight is a feature of --higher-arch plan's cell network; add "
+                              "--higher-arch plan (maze) or drop it")
         if self.higher_arch == "plan" and self.algo == "dipper-reparam":
             raise ConfigError("--higher-arch plan draws its cell without reparameterisation, so dipper-reparam's "
                               "feasibility gradient cannot reach it; use --algo dipper-feasible (or another) with plan")

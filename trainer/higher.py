@@ -74,14 +74,17 @@ class MazePlanner(nn.Module):
     free cell its number of maze steps to each (d = log v / log γ, capped at ``iterations``). It has
     no parameters and reads only the observation (the grid, the gripper's and the goal's positions).
     What π_U learns is which cell to propose: a per-cell network (1×1 convolutions, so one rule for
-    every cell of every maze) turns [d to the gripper, d to the goal] into a logit; walls are never
+    every cell of every maze) turns [d to the gripper, d to the goal] (with ``straight_line``, also the
+    gripper's straight-line distance to the cell: a cell whose maze steps exceed it lies behind a
+    wall) into a logit; walls are never
     proposed; the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a categorical
     over the cells' points. At initialisation the goal's cell has a logit ``goal_bonus`` above the rest,
     so π_U proposes the goal, like the MLP with its goal anchor.
     """
 
     def __init__(self, grid_shape: tuple[int, int], grid_origin: np.ndarray, cell_size: float, state_dim: int,
-                 hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 3.0):
+                 hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 3.0,
+                 straight_line: bool = False):
         super().__init__()
         rows, cols = grid_shape
         centres = np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1)
@@ -89,8 +92,9 @@ class MazePlanner(nn.Module):
         self.register_buffer("centres", torch.as_tensor(centres.reshape(-1, 2), dtype=torch.float32))
         self.register_buffer("origin", torch.as_tensor(np.asarray(grid_origin, np.float32)))
         self.grid_shape, self.state_dim, self.cell_size = (rows, cols), state_dim, float(cell_size)
-        self.iterations, self.gamma = iterations, gamma
-        self.head = nn.Sequential(nn.Conv2d(2, hidden, 1), nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
+        self.iterations, self.gamma, self.straight_line = iterations, gamma, straight_line
+        channels = 3 if straight_line else 2
+        self.head = nn.Sequential(nn.Conv2d(channels, hidden, 1), nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
                                   nn.Conv2d(hidden, 1, 1))
         nn.init.uniform_(self.head[-1].weight, -1e-3, 1e-3)
         nn.init.zeros_(self.head[-1].bias)
@@ -129,7 +133,12 @@ class MazePlanner(nn.Module):
         free = (1.0 - walls).reshape(-1, rows * cols)
         free[rows_, goal] = 1.0  # a goal inside a wall is still where distances lead
         steps = self.maze_steps(free.reshape(-1, rows, cols).repeat(2, 1, 1), torch.cat([grip, goal]))
-        features = torch.stack([steps[: len(grip)], steps[len(grip) :]], 1) / 10.0  # (B, 2, H, W)
+        channels = [steps[: len(grip)], steps[len(grip) :]]
+        if self.straight_line:  # the gripper's straight-line distance to each cell, in cells: beside the maze
+            # steps it says which cells lie in the open (steps ≈ distance) and which behind a wall
+            channels.append((torch.linalg.vector_norm(self.centres[None] - raw[:, None, :2], dim=-1)
+                             / self.cell_size).reshape(-1, rows, cols))
+        features = torch.stack(channels, 1) / 10.0  # (B, 2 or 3, H, W)
         logits = self.head(features).flatten(1) + self.goal_bonus * F.one_hot(goal, rows * cols)
         logits = logits.masked_fill(free < 0.5, WALL_LOGIT)
         points = torch.cat([self.centres.expand(len(goal), -1, -1), raw[:, None, -1:].expand(-1, rows * cols, 1)], -1)
