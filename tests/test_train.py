@@ -378,6 +378,38 @@ def test_an_undone_label_leaves_the_dpo_data_at_the_next_poll(tmp_path, holdout_
         store.close()
 
 
+def test_several_answers_on_one_pair_are_one_soft_label(tmp_path):
+    """Answers of several annotators on one pair are one DPO entry whose P(first preferred) is their
+    mean; an undo takes its answer out of the mean; 30 names on one pair still make one entry."""
+    import dataclasses
+
+    config = dataclasses.replace(tiny("dipper", tmp_path), teacher="none")
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    trainer.train_episode()  # 3 pairs in the store, no labels
+    web = Store.for_run(tmp_path)
+    pair, other = (web.next_pair(name).pair_id for name in ("alice", "bob"))
+    alice = web.add_label(pair, "alice", "left")
+    bob = web.add_label(pair, "bob", "right")
+    carol = web.add_label(pair, "carol", "left")
+    web.add_label(other, "alice", "equal")
+    trainer.ingest_labels()
+    data = trainer.preferences
+    assert data.pair_ids == [pair, other] and data.preference == pytest.approx([2 / 3, 0.5])
+    web.retract_label(carol, "carol")
+    trainer.ingest_labels()
+    assert data.preference == [0.5, 0.5]  # alice's left and bob's right
+    for label_id, name in ((alice, "alice"), (bob, "bob")):
+        web.retract_label(label_id, name)
+    trainer.ingest_labels()
+    assert data.pair_ids == [other] and len(data.obs) == 1 and data.segment_ids == set(web.pair(other))
+    for i in range(30):
+        web.add_label(pair, f"name-{i}", "right")
+    trainer.ingest_labels()
+    assert data.pair_ids == [other, pair] and data.preference == [0.5, 0.0] and len(data.obs) == 2
+    for store in (web, trainer.store):
+        store.close()
+
+
 @pytest.mark.parametrize("eps", [0.0, 0.2])
 def test_label_smoothing_bounds_the_logit_dpo_fits(tmp_path, eps):
     """Conservative DPO: on a strict label repeated, eq. 15's logit (with its reference) settles

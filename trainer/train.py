@@ -85,7 +85,11 @@ class Episode:
 
 
 class PreferenceDataset:
-    """Labelled pairs ready for eq. 15: segment arrays stacked, y = P(segment 1 preferred)."""
+    """Labelled pairs ready for eq. 15: segment arrays stacked, y = P(segment 1 preferred).
+
+    One entry per pair of the store: several annotators' answers on one pair are one soft label,
+    the mean of their P(segment 1 preferred) (two who disagree make 0.5), so the data set grows
+    with pairs, not with answers, and many names answering one pair move it no more than one."""
 
     def __init__(self) -> None:
         self.obs: list[np.ndarray] = []  # (2, L, S + C)
@@ -94,14 +98,24 @@ class PreferenceDataset:
         self.subgoals: list[np.ndarray] = []  # (2, L, G)
         self.reference: list[np.ndarray] = []  # (2, L) behaviour log π_U (zeros where none was stored)
         self.preference: list[float] = []
-        self.label_ids: list[int | None] = []  # the store's label behind each pair (None: not from the store)
+        self.label_ids: list[int | None] = []  # the store's first label behind each entry (None: not from the store)
+        self.pair_ids: list[int | None] = []  # the store's pair of each entry (None: not from the store)
         self.segment_ids: set[int] = set()  # every segment in a pair here
         self._pair_segments: list[set[int]] = []  # each pair's
+        self._answers: list[dict[int | None, float]] = []  # each entry's standing answers: label id -> P(first)
+        self._entry: dict[int, int] = {}  # pair id -> its entry
 
     def __len__(self) -> int:
         return len(self.preference)
 
-    def add(self, first: Segment, second: Segment, preference: float, label_id: int | None = None) -> None:
+    def add(self, first: Segment, second: Segment, preference: float, label_id: int | None = None,
+            pair_id: int | None = None) -> None:
+        """A labelled pair; another answer on a pair already here joins its soft label."""
+        if pair_id is not None and pair_id in self._entry:
+            i = self._entry[pair_id]
+            self._answers[i][label_id] = preference
+            self.preference[i] = float(np.mean(list(self._answers[i].values())))
+            return
         pair = (first, second)
         self.obs.append(np.stack([segment_observations(s) for s in pair]))
         self.goal.append(np.stack([s.desired_goal for s in pair]))
@@ -111,18 +125,31 @@ class PreferenceDataset:
                                         else np.zeros(s.num_steps, np.float32) for s in pair]))
         self.preference.append(preference)
         self.label_ids.append(label_id)
+        self.pair_ids.append(pair_id)
         self.segment_ids.update(s.id for s in pair if s.id is not None)
         self._pair_segments.append({s.id for s in pair if s.id is not None})
+        self._answers.append({label_id: preference})
+        if pair_id is not None:
+            self._entry[pair_id] = len(self) - 1
 
     def remove(self, label_ids: set[int]) -> int:
-        """Drop the pairs of these labels (undone by their annotators); returns how many went."""
-        keep = [i for i, label_id in enumerate(self.label_ids) if label_id not in label_ids]
+        """Drop these labels (undone by their annotators): a pair goes with its last standing answer,
+        else its soft label is the mean of the answers left. Returns how many pairs went."""
+        for i, answers in enumerate(self._answers):
+            if label_ids & answers.keys():
+                for label_id in label_ids & answers.keys():
+                    del answers[label_id]
+                if answers:
+                    self.preference[i] = float(np.mean(list(answers.values())))
+                    self.label_ids[i] = next(iter(answers))
+        keep = [i for i, answers in enumerate(self._answers) if answers]
         dropped = len(self) - len(keep)
         if dropped:
             for items in (self.obs, self.goal, self.achieved, self.subgoals, self.reference, self.preference,
-                          self.label_ids, self._pair_segments):
+                          self.label_ids, self.pair_ids, self._pair_segments, self._answers):
                 items[:] = [items[i] for i in keep]
             self.segment_ids = set().union(*self._pair_segments)
+            self._entry = {pair_id: i for i, pair_id in enumerate(self.pair_ids) if pair_id is not None}
         return dropped
 
     def strict_share(self) -> float:
@@ -525,9 +552,9 @@ class Trainer:
                 continue
             first, second = (self._segment(i) for i in (label.segment_1_id, label.segment_2_id))
             if in_held or (not in_train and is_held_out(label.pair_id, self.config.holdout_share)):
-                self.held_out.add(first, second, label.p_left, label.id)
+                self.held_out.add(first, second, label.p_left, label.id, label.pair_id)
             else:
-                self.preferences.add(first, second, label.p_left, label.id)
+                self.preferences.add(first, second, label.p_left, label.id, label.pair_id)
         return len(labels) + len(undone)
 
     def poll_labels(self) -> None:
