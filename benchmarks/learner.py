@@ -252,9 +252,11 @@ def plot(results: list[dict], path: Path, env: str) -> None:
     accuracy_ax.set(xlabel="env steps", ylabel="held-out pair accuracy of π_U's implied preference", ylim=(0, 1),
                     title="one line per seed")
     accuracy_ax.axhline(0.5, color="grey", lw=0.5)
-    success_ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    # below the panels: variant names with their flags are long, and inside a panel they squeeze it
+    handles, labels = success_ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper left", bbox_to_anchor=(0.0, 0.0), fontsize=8, frameon=False)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
 
 
 if __name__ == "__main__":
