@@ -8,7 +8,8 @@ maze than the gripper's cell (a step along a way round the walls), their mean di
 oracle's waypoint (``--algo oracle``: 3 cells ahead on a shortest path), and the success rate;
 with ``--oracle``, the success of the same primitive under the oracle's waypoints (its ceiling).
 
-    python benchmarks/plan_modes.py benchmarks/results/r5/maze__dipper*__0 --episodes 50
+    python benchmarks/plan_modes.py benchmarks/results/r5/maze__dipper*__0 --episodes 50 [--oracle]
+    python benchmarks/plan_modes.py benchmarks/results/r5/maze__dipper*__0 --labels
 """
 
 from __future__ import annotations
@@ -55,6 +56,32 @@ def modes(run_dir: Path, episodes: int, seed: int, oracle: bool = False) -> dict
     return result
 
 
+def goal_labels(run_dir: Path) -> dict:
+    """What the run's labels say of the goal: how many compare the goal (as one side's subgoal)
+    with another cell, and how often the goal's side is preferred (soft labels count as given)."""
+    from db import Store
+
+    store = Store.for_run(run_dir)
+    segments: dict[int, object] = {}
+
+    def segment(segment_id: int):
+        if segment_id not in segments:
+            segments[segment_id] = store.segment(segment_id)
+        return segments[segment_id]
+
+    labels = [label for label in store.label_records() if label.p_left is not None]
+    against, wins = 0, 0.0
+    for label in labels:
+        at_goal = [bool(np.linalg.norm(s.subgoals[0] - s.desired_goal) < 1e-3)
+                   for s in (segment(label.segment_1_id), segment(label.segment_2_id))]
+        if at_goal[0] != at_goal[1]:
+            against += 1
+            wins += label.p_left if at_goal[0] else 1.0 - label.p_left
+    store.close()
+    return {"run": run_dir.name, "labels": len(labels), "goal_against_another_cell": against,
+            "goal_preferred": wins / against if against else float("nan")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of maze runs")
@@ -62,9 +89,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=77, help="held-out mazes, as `dipper eval --seed`")
     parser.add_argument("--oracle", action="store_true",
                         help="also score the run's primitive under the oracle's waypoints on the same mazes")
+    parser.add_argument("--labels", action="store_true",
+                        help="instead: what the run's labels say of the goal (pairs of the goal against another "
+                             "cell, and how often the goal won); one-step (branch) segments")
     args = parser.parse_args()
     for run in args.runs:
-        print(json.dumps(modes(run, args.episodes, args.seed, args.oracle)), flush=True)
+        result = goal_labels(run) if args.labels else modes(run, args.episodes, args.seed, args.oracle)
+        print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":
