@@ -328,6 +328,8 @@ def test_branch_pairing_refuses_longer_segments():
         with pytest.raises(Exception, match="branches-per-episode"):
             TrainConfig(pairing="branch", branches_per_episode=bad).validate()
     assert TrainConfig(pairing="branch").segment_steps() == 1
+    with pytest.raises(Exception, match="--pairing branch"):
+        TrainConfig(branch_against="mode").validate()
 
 
 @pytest.mark.parametrize("holdout_share", [0.0, 1.0])

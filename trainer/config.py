@@ -207,6 +207,9 @@ class TrainConfig:
         if self.higher_arch in ("conv", "plan") and self.env != "maze":
             raise ConfigError(f"--higher-arch {self.higher_arch} reads the maze grid; use --env maze or --higher-arch mlp "
                               f"(got {self.env!r})")
+        if self.branch_against != "draw" and self.pairing != "branch":
+            raise ConfigError(f"--branch-against {self.branch_against} says what a branch is paired with; add "
+                              "--pairing branch or drop it")
         if self.higher_plan_straight and self.higher_arch != "plan":
             raise ConfigError("--higher-plan-straight is a feature of --higher-arch plan's cell network; add "
                               "--higher-arch plan (maze) or drop it")
