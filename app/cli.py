@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -74,8 +76,6 @@ class TrainerSupervisor:
     HEALTHY_SECONDS = 120.0  # a trainer that ran this long resets the back-off
 
     def __init__(self, make_process) -> None:
-        import threading
-
         self._make = make_process
         self.process = None
         self.restarts = 0
@@ -88,15 +88,11 @@ class TrainerSupervisor:
         self._thread.start()
 
     def _launch(self) -> None:
-        import time
-
         self.process = self._make()
         self.process.start()
         self._started_at = time.monotonic()
 
     def _watch(self) -> None:
-        import time
-
         deaths = 0
         while not self._stop.wait(self.CHECK_SECONDS):
             process = self.process
@@ -116,8 +112,6 @@ class TrainerSupervisor:
 
     def health(self) -> str | None:
         """None while the trainer runs; else that it is down and since when."""
-        import time
-
         down = self._down
         if down is None:
             return None
