@@ -237,3 +237,54 @@ def test_plan_straight_line_feature_tells_the_open_from_behind_a_wall():
     with pytest.raises(ConfigError, match="--higher-arch plan"):
         TrainConfig(higher_plan_straight=True).validate()
     env.close()
+
+
+def _bfs_steps(free: np.ndarray, source: tuple[int, int]) -> np.ndarray:
+    """Maze steps from ``source`` over the free cells by breadth-first search (−1: unreached)."""
+    steps = np.full(free.shape, -1)
+    steps[source], frontier = 0, [source]
+    while frontier:
+        nxt = []
+        for r, c in frontier:
+            for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                cell = (r + dr, c + dc)
+                if 0 <= cell[0] < free.shape[0] and 0 <= cell[1] < free.shape[1] and free[cell] and steps[cell] < 0:
+                    steps[cell] = steps[r, c] + 1
+                    nxt.append(cell)
+        frontier = nxt
+    return steps
+
+
+def test_branch_near_draws_only_cells_a_few_maze_steps_from_the_gripper(tmp_path):
+    """``--branch-near R``: a branch's cell is drawn among the free cells within R maze steps (BFS)
+    of the gripper's, several of them, its stored log π_U the unrestricted π_U's; without it draws
+    land farther too. Other architectures or pairings refuse the flag."""
+    from db import Store
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.sac import SACConfig
+    from trainer.train import Trainer
+
+    config = TrainConfig(algo="dipper-feasible", run_dir=str(tmp_path), higher_arch="plan", pairing="branch",
+                         branch_near=2, higher_goal_bonus=0.0, higher_init_log_std=-6.0, lower=SACConfig(hidden=32, layers=1, batch_size=32),
+                         higher_hidden=16, higher_layers=1, torch_threads=1)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    maze = trainer.env.unwrapped
+    obs = trainer.env.reset(seed=3)[0]
+    steps = _bfs_steps(maze.maze == 0, tuple(int(v) for v in maze.point_cell(obs["achieved_goal"])))
+    torch.manual_seed(0)
+    near = [trainer.branch(trainer.env, obs, step=0, noise_seed=None) for _ in range(60)]
+    cells = [tuple(int(v) for v in maze.point_cell(b.subgoal)) for b in near]
+    assert all(0 <= steps[cell] <= 2 for cell in cells), sorted({int(steps[cell]) for cell in cells})
+    assert len(set(cells)) >= 4
+    inputs = trainer.higher_inputs(obs["observation"], obs["desired_goal"])
+    for branch in near[:5]:
+        assert branch.behaviour_logp == pytest.approx(
+            float(trainer.policy.log_prob(inputs, torch.as_tensor(branch.subgoal))), abs=1e-5)
+    anywhere = [trainer.propose_subgoal(obs, True)[0] for _ in range(60)]
+    assert max(steps[tuple(int(v) for v in maze.point_cell(g))] for g in anywhere) > 2
+    trainer.store.close()
+    for bad in ({"branch_near": 2, "pairing": "branch"}, {"branch_near": 2, "higher_arch": "plan"}):
+        with pytest.raises(ConfigError, match="--branch-near 2"):
+            TrainConfig(env="maze", **bad).validate()
+    with pytest.raises(ConfigError, match="--branch-near must be >= 0"):
+        TrainConfig(env="maze", higher_arch="plan", pairing="branch", branch_near=-1).validate()

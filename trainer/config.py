@@ -82,6 +82,10 @@ class TrainConfig:
     branch_widen: float = 0.0
     """branch pairing: nats added to π_U's log σ when the branch's subgoal is drawn, so a pair can
     compare π_U's own choice with a farther alternative (0: the same π_U)"""
+    branch_near: int = 0
+    """branch pairing, --higher-arch plan: draw the branch's cell from π_U restricted to the free
+    cells within this many maze steps of the gripper (the cells a k-step chase can reach, where a
+    waypoint that beats the goal lies), its stored log π_U still π_U's own; 0: anywhere in the maze"""
     branch_against: str = "draw"
     """branch pairing: what the branch is compared with, the subgoal the episode goes on with at that
     step: draw (another draw of π_U) or mode (π_U's most probable subgoal, the one evaluation
@@ -191,7 +195,7 @@ class TrainConfig:
             raise ConfigError(f"--holdout-share must be in [0, 1); got {self.holdout_share}")
         if not 0 < self.dpo_anchor_tau <= 1:
             raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
-        for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads"):
+        for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads", "branch_near"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if self.query_selection == "uncertain" and self.algo not in LABEL_LEARNERS:
@@ -210,6 +214,9 @@ class TrainConfig:
         if self.branch_against != "draw" and self.pairing != "branch":
             raise ConfigError(f"--branch-against {self.branch_against} says what a branch is paired with; add "
                               "--pairing branch or drop it")
+        if self.branch_near and (self.higher_arch != "plan" or self.pairing != "branch"):
+            raise ConfigError(f"--branch-near {self.branch_near} restricts a branch's draw to the plan π_U's cells near "
+                              "the gripper; add --higher-arch plan --pairing branch (maze) or drop it")
         if self.higher_plan_straight and self.higher_arch != "plan":
             raise ConfigError("--higher-plan-straight is a feature of --higher-arch plan's cell network; add "
                               "--higher-arch plan (maze) or drop it")

@@ -123,17 +123,27 @@ class MazePlanner(nn.Module):
         floor = self.gamma ** self.iterations
         return torch.log(v.clamp_min(floor)) / math.log(self.gamma)
 
+    def _steps(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The free cells (B, H·W; the goal's counts as free), the goal's cell (B,) and the maze steps
+        (2B, H, W): rows [:B] from the gripper's cell, rows [B:] from the goal's."""
+        rows, cols = self.grid_shape
+        walls = raw[:, self.state_dim : self.state_dim + rows * cols].reshape(-1, rows, cols)
+        grip, goal = self._cell_index(raw[:, :2]), self._cell_index(raw[:, -3:-1])
+        free = (1.0 - walls).reshape(-1, rows * cols)
+        free[torch.arange(len(goal)), goal] = 1.0  # a goal inside a wall is still where distances lead
+        return free, goal, self.maze_steps(free.reshape(-1, rows, cols).repeat(2, 1, 1), torch.cat([grip, goal]))
+
+    def gripper_steps(self, raw: torch.Tensor) -> torch.Tensor:
+        """(B, H·W) maze steps from the gripper's cell to every cell (``iterations`` where unreached)."""
+        return self._steps(raw)[2][: len(raw)].flatten(1)
+
     def forward(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-probabilities (B, H·W) of the cells and their points (B, H·W, 3) (the goal's cell: the
         goal) for (B, D) raw higher-level inputs [state (gripper x, y, z first), cells, goal]."""
         rows, cols = self.grid_shape
-        walls = raw[:, self.state_dim : self.state_dim + rows * cols].reshape(-1, rows, cols)
-        grip, goal = self._cell_index(raw[:, :2]), self._cell_index(raw[:, -3:-1])
+        free, goal, steps = self._steps(raw)
         rows_ = torch.arange(len(goal))
-        free = (1.0 - walls).reshape(-1, rows * cols)
-        free[rows_, goal] = 1.0  # a goal inside a wall is still where distances lead
-        steps = self.maze_steps(free.reshape(-1, rows, cols).repeat(2, 1, 1), torch.cat([grip, goal]))
-        channels = [steps[: len(grip)], steps[len(grip) :]]
+        channels = [steps[: len(goal)], steps[len(goal) :]]
         if self.straight_line:  # the gripper's straight-line distance to each cell, in cells: beside the maze
             # steps it says which cells lie in the open (steps ≈ distance) and which behind a wall
             channels.append((torch.linalg.vector_norm(self.centres[None] - raw[:, None, :2], dim=-1)
@@ -226,14 +236,20 @@ class SubgoalPolicy(nn.Module):
         return (gaussian - log_det).sum(dim=-1)
 
     def sample(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None, deterministic: bool = False,
-               widen: float = 0.0) -> torch.Tensor:
+               widen: float = 0.0, near: int = 0) -> torch.Tensor:
         """A subgoal per input row; reparameterised, so it is differentiable w.r.t. the policy.
         ``widen`` adds that many nats to log σ for this draw (an exploratory alternative); with a
         planner it also divides the cells' logits by e^widen, and the cell is drawn (not
-        reparameterised: no gradient reaches the choice) and jittered by the fixed σ in u."""
+        reparameterised: no gradient reaches the choice) and jittered by the fixed σ in u. ``near``
+        (planner only, > 0) draws only among the cells within that many maze steps of the gripper
+        (``--branch-near``), π_U renormalised over them."""
         if self.planner is not None and not deterministic:
             log_p, points, log_std = self._cells(inputs)
-            cell = torch.distributions.Categorical(logits=log_p / math.exp(widen)).sample()
+            logits = log_p / math.exp(widen)
+            if near > 0:  # the gripper's own cell (0 steps) is always among them
+                steps = self.planner.gripper_steps(inputs.reshape(-1, inputs.shape[-1])[:, self.input_dim :])
+                logits = logits.masked_fill(steps.reshape(logits.shape) > near + 0.5, WALL_LOGIT)
+            cell = torch.distributions.Categorical(logits=logits).sample()
             mean = self._unsquash(self._pick(points, cell), margin=1e-3)
         else:
             mean, log_std = self.gaussian(inputs, anchor)

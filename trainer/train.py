@@ -319,9 +319,10 @@ class Trainer:
         return np.clip(base + action * half, self.subgoal_low, self.subgoal_high).astype(np.float32)
 
     def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool, env=None,
-                        widen: float = 0.0) -> tuple[np.ndarray, np.ndarray, float]:
+                        widen: float = 0.0, near: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
         """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER).
-        ``widen`` draws DIPPER's subgoal with log σ raised by that much (its log π_U stays π_U's own).
+        ``widen`` draws DIPPER's subgoal with log σ raised by that much, ``near`` (plan) among the cells
+        within that many maze steps of the gripper; either way its log π_U stays π_U's own.
 
         ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path;
         ``--algo flat`` has no higher level: the primitive always chases g* (clipped to the box)."""
@@ -339,7 +340,7 @@ class Trainer:
         anchor_t = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
         with torch.no_grad():
             inputs = self.higher_inputs(obs["observation"], goal)
-            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore, widen=widen)
+            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore, widen=widen, near=near)
             logp = float(self.policy.log_prob(inputs, subgoal, anchor_t))
         subgoal = subgoal.numpy()
         return subgoal, np.zeros_like(subgoal), logp
@@ -360,11 +361,12 @@ class Trainer:
 
     def branch(self, env, obs: dict, step: int, noise_seed: int | None) -> Branch:
         """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``; log σ raised by
-        ``--branch-widen``), chase it for k steps from here and put the physics state back. Its
+        ``--branch-widen``; with ``--branch-near`` among the cells near the gripper), chase it for k steps from here and put the physics state back. Its
         stored log-probability is π_U's own, DPO's reference (the policy that collected the pair)."""
         unwrapped = env.unwrapped
         saved = unwrapped.get_replay_state()
-        subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen)
+        subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
+                                                near=self.config.branch_near)
         with self.noise(noise_seed):
             _, _, trace = self.chase(env, obs, subgoal, explore=True, raw=True)
         unwrapped.set_replay_state(obs["observation"][self.state_dim :], obs["desired_goal"], saved)
