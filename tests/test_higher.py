@@ -288,3 +288,30 @@ def test_branch_near_draws_only_cells_a_few_maze_steps_from_the_gripper(tmp_path
             TrainConfig(env="maze", **bad).validate()
     with pytest.raises(ConfigError, match="--branch-near must be >= 0"):
         TrainConfig(env="maze", higher_arch="plan", pairing="branch", branch_near=-1).validate()
+
+
+def test_plan_reach_proposes_only_the_goal_or_cells_near_the_gripper():
+    """``--higher-plan-reach R``: π_U's categorical puts mass only on the goal's cell and on free cells
+    within R maze steps (BFS) of the gripper's cell, all of those; other architectures refuse it."""
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.higher import WALL_LOGIT, MazePlanner
+    from trainer.tasks import TASKS
+
+    env = TASKS["maze"].make()
+    maze = env.unwrapped
+    rows, cols = maze.maze.shape
+    for seed in (1, 6):
+        obs, _ = env.reset(seed=seed)
+        raw = torch.as_tensor(np.concatenate([obs["observation"], obs["desired_goal"]]), dtype=torch.float32)[None]
+        steps = _bfs_steps(maze.maze == 0, tuple(int(v) for v in maze.point_cell(obs["achieved_goal"])))
+        goal = tuple(int(v) for v in maze.point_cell(obs["desired_goal"]))
+        expected = (steps >= 0) & (steps <= 2)
+        expected[goal] = True
+        log_p, _ = MazePlanner(maze.maze.shape, maze.grid_origin, maze.cell_size, state_dim=3, reach=2)(raw)
+        proposed = (log_p[0] > WALL_LOGIT / 2).reshape(rows, cols).numpy()
+        np.testing.assert_array_equal(proposed, expected)
+        assert 3 <= expected.sum() < (maze.maze == 0).sum() - 5
+        torch.testing.assert_close(log_p[0].exp().sum(), torch.tensor(1.0))
+    env.close()
+    with pytest.raises(ConfigError, match="--higher-plan-reach 3"):
+        TrainConfig(env="maze", higher_plan_reach=3).validate()

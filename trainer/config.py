@@ -128,6 +128,10 @@ class TrainConfig:
     """--higher-arch plan: give the per-cell network the gripper's straight-line distance to each cell
     beside its maze steps to the gripper and to the goal, so it can tell a cell in the open from one
     behind a wall (the goal behind a wall is where a waypoint beats it)"""
+    higher_plan_reach: int = 0
+    """--higher-arch plan: π_U proposes only the goal or a free cell within this many maze steps of
+    the gripper (a subgoal range about the state, as HIRO bounds its subgoals; the k-step chase's
+    reach), so its draws are the local alternatives a waypoint is found among; 0: any free cell"""
     higher_goal_bonus: float = 3.0
     """--higher-arch plan: the goal cell's logit above the other cells' at the start (the mode is the
     goal whatever it is; 3 draws the goal's cell about 1 time in 4 and another free cell otherwise)"""
@@ -195,7 +199,8 @@ class TrainConfig:
             raise ConfigError(f"--holdout-share must be in [0, 1); got {self.holdout_share}")
         if not 0 < self.dpo_anchor_tau <= 1:
             raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
-        for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads", "branch_near"):
+        for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads", "branch_near",
+                     "higher_plan_reach"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if self.query_selection == "uncertain" and self.algo not in LABEL_LEARNERS:
@@ -217,6 +222,9 @@ class TrainConfig:
         if self.branch_near and (self.higher_arch != "plan" or self.pairing != "branch"):
             raise ConfigError(f"--branch-near {self.branch_near} restricts a branch's draw to the plan π_U's cells near "
                               "the gripper; add --higher-arch plan --pairing branch (maze) or drop it")
+        if self.higher_plan_reach and self.higher_arch != "plan":
+            raise ConfigError(f"--higher-plan-reach {self.higher_plan_reach} bounds the plan π_U's cells; add "
+                              "--higher-arch plan (maze) or drop it")
         if self.higher_plan_straight and self.higher_arch != "plan":
             raise ConfigError("--higher-plan-straight is a feature of --higher-arch plan's cell network; add "
                               "--higher-arch plan (maze) or drop it")

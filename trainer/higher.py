@@ -77,14 +77,15 @@ class MazePlanner(nn.Module):
     every cell of every maze) turns [d to the gripper, d to the goal] (with ``straight_line``, also the
     gripper's straight-line distance to the cell: a cell whose maze steps exceed it lies behind a
     wall) into a logit; walls are never
-    proposed; the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a categorical
+    proposed (with ``reach``, nor cells more than that many maze steps from the gripper, bar the
+    goal's); the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a categorical
     over the cells' points. At initialisation the goal's cell has a logit ``goal_bonus`` above the rest,
     so π_U proposes the goal, like the MLP with its goal anchor.
     """
 
     def __init__(self, grid_shape: tuple[int, int], grid_origin: np.ndarray, cell_size: float, state_dim: int,
                  hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 3.0,
-                 straight_line: bool = False):
+                 straight_line: bool = False, reach: int = 0):
         super().__init__()
         rows, cols = grid_shape
         centres = np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1)
@@ -92,7 +93,7 @@ class MazePlanner(nn.Module):
         self.register_buffer("centres", torch.as_tensor(centres.reshape(-1, 2), dtype=torch.float32))
         self.register_buffer("origin", torch.as_tensor(np.asarray(grid_origin, np.float32)))
         self.grid_shape, self.state_dim, self.cell_size = (rows, cols), state_dim, float(cell_size)
-        self.iterations, self.gamma, self.straight_line = iterations, gamma, straight_line
+        self.iterations, self.gamma, self.straight_line, self.reach = iterations, gamma, straight_line, reach
         channels = 3 if straight_line else 2
         self.head = nn.Sequential(nn.Conv2d(channels, hidden, 1), nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
                                   nn.Conv2d(hidden, 1, 1))
@@ -150,7 +151,10 @@ class MazePlanner(nn.Module):
                              / self.cell_size).reshape(-1, rows, cols))
         features = torch.stack(channels, 1) / 10.0  # (B, 2 or 3, H, W)
         logits = self.head(features).flatten(1) + self.goal_bonus * F.one_hot(goal, rows * cols)
-        logits = logits.masked_fill(free < 0.5, WALL_LOGIT)
+        proposable = free > 0.5
+        if self.reach > 0:  # --higher-plan-reach: the goal or a cell the gripper is at most ``reach`` maze steps from
+            proposable &= (channels[0].flatten(1) <= self.reach + 0.5) | F.one_hot(goal, rows * cols).bool()
+        logits = logits.masked_fill(~proposable, WALL_LOGIT)
         points = torch.cat([self.centres.expand(len(goal), -1, -1), raw[:, None, -1:].expand(-1, rows * cols, 1)], -1)
         points[rows_, goal] = raw[:, -3:]
         return torch.log_softmax(logits, -1), points

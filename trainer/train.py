@@ -276,7 +276,8 @@ class Trainer:
         if config.higher_arch == "conv":
             encoder = MazeEncoder(*grid)
         if config.higher_arch == "plan":
-            planner = MazePlanner(*grid, goal_bonus=config.higher_goal_bonus, straight_line=config.higher_plan_straight)
+            planner = MazePlanner(*grid, goal_bonus=config.higher_goal_bonus, straight_line=config.higher_plan_straight,
+                                  reach=config.higher_plan_reach)
         return SubgoalPolicy(input_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
                              init_log_std=config.higher_init_log_std, encoder=encoder, planner=planner)
 
