@@ -18,6 +18,15 @@ import datetime as dt
 from collections.abc import Callable, Iterable
 
 
+LEASE_RENEWALS = 3
+"""A lease renews (a reload, another ``/next``) to at most this many lease lengths after the pair was
+first shown without an answer; the annotator is then not given that pair again for one lease
+length, so one client polling under many names cannot keep pairs from the others."""
+SHOWN_SECONDS = 900.0
+"""How long a showing's time is kept for the label that answers it (a later answer is stored
+without its shown time), so the pairs shown and never answered do not pile up in memory."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Lease:
     """A pair handed to one annotator by ``Store.next_pair`` (times are timezone-aware UTC)."""
@@ -50,6 +59,7 @@ class PairQueue:
         self._held: dict[str, Lease] = {}  # annotator -> their latest lease
         self._shown: dict[tuple[int, str], dt.datetime] = {}  # (pair id, annotator) -> first showing, until labelled
         self._again: dict[str, int] = {}  # annotator -> the pair whose answer they undid: shown to them next
+        self._swept_at: dt.datetime | None = None  # when ``_sweep`` last dropped what no hand-out needs
 
     # -- what the store tells it --------------------------------------------------------------
     def add_pairs(self, rows: Iterable[tuple[int, int, int]]) -> None:
@@ -102,21 +112,28 @@ class PairQueue:
         """The order of ``Store.next_pair``: the pair they hold, the pair whose answer they just
         undid (even when leased to another: it is theirs to correct), the oldest unlabelled pair, the
         oldest pair only others labelled; never one leased to someone else, never one they labelled."""
-        until = now + dt.timedelta(seconds=lease_seconds)
-        held = self._held.get(annotator)
-        if held is not None and held.leased_until > now:
-            return self._lease(dataclasses.replace(held, leased_until=until), now)
+        self._sweep(now, lease_seconds)
+        lease = dt.timedelta(seconds=lease_seconds)
+        held, avoid = self._held.get(annotator), None
+        if held is not None:
+            cap = held.shown_at + LEASE_RENEWALS * lease
+            if held.leased_until > now:  # renewed, never past its cap
+                return self._lease(dataclasses.replace(held, leased_until=min(now + lease, cap)), now)
+            if held.leased_until >= cap and now < cap + lease:  # kept to its cap unanswered: another pair, if any
+                avoid = self._position[held.pair_id]
         again = self._again.pop(annotator, None)
         if again is not None and again in self._position and annotator not in self._labellers.get(again, ()):
             position = self._position[again]
         else:
-            position = self._first_free_unlabelled(annotator, now)
+            position = self._first_free_unlabelled(annotator, now, avoid)
         if position is None:  # unlabelled pairs left are leased to others, so: pairs they did not label
-            mine = self._labelled_from[annotator] = self._skip(self._labelled_from.get(annotator, 0),
-                                                               lambda labellers: annotator in labellers)
-            position = self._first_free(mine, annotator, now, lambda labellers: annotator not in labellers)
+            mine = self._skip(self._labelled_from.get(annotator, 0), lambda labellers: annotator in labellers)
+            if mine:  # a name that labelled nothing keeps no state here
+                self._labelled_from[annotator] = mine
+            position = self._first_free(mine, annotator, now, lambda labellers: annotator not in labellers, avoid)
         if position is None:
             return None
+        until = now + lease
         pair_id, left, right = self.pairs[position]
         self._shown[pair_id, annotator] = now  # a fresh showing, even of a pair whose lease lapsed
         return self._lease(Lease(pair_id, left, right, annotator, now, until), now)
@@ -128,6 +145,19 @@ class PairQueue:
         if not self._leased_to_another(self._position[lease.pair_id], lease.annotator, now):
             self._leases[lease.pair_id] = lease
         return lease
+
+    def _sweep(self, now: dt.datetime, lease_seconds: float) -> None:
+        """At most once a lease length: drop the expired leases, the held leases whose rest after
+        their cap is over too, and showings older than ``SHOWN_SECONDS`` (none of them decides a
+        hand-out), so memory follows the pairs on screen, not every name and showing ever seen."""
+        lease = dt.timedelta(seconds=lease_seconds)
+        if self._swept_at is not None and now - self._swept_at < lease:
+            return
+        self._swept_at = now
+        self._leases = {pair_id: held for pair_id, held in self._leases.items() if held.leased_until > now}
+        self._held = {name: held for name, held in self._held.items() if held.leased_until + lease > now}
+        oldest = now - dt.timedelta(seconds=SHOWN_SECONDS)
+        self._shown = {key: shown for key, shown in self._shown.items() if shown > oldest}
 
     def _labellers_at(self, position: int) -> set[str] | tuple[()]:
         return self._labellers.get(self.pairs[position][0], ())
@@ -152,20 +182,21 @@ class PairQueue:
         lease = self._leases.get(self.pairs[position][0])
         return lease is not None and lease.annotator != annotator and lease.leased_until > now
 
-    def _first_free_unlabelled(self, annotator: str, now: dt.datetime) -> int | None:
-        """The oldest pair nobody labelled that is not leased to another annotator."""
+    def _first_free_unlabelled(self, annotator: str, now: dt.datetime, avoid: int | None = None) -> int | None:
+        """The oldest pair nobody labelled that is not leased to another annotator (nor at ``avoid``)."""
         position = self._find_unlabelled(0)
         while position < len(self.pairs):
-            if not self._leased_to_another(position, annotator, now):
+            if position != avoid and not self._leased_to_another(position, annotator, now):
                 return position
             position = self._find_unlabelled(position + 1)
         return None
 
     def _first_free(self, position: int, annotator: str, now: dt.datetime,
-                    wanted: Callable[[set[str]], bool]) -> int | None:
-        """The first position from ``position`` on whose pair is ``wanted`` and not leased to another."""
+                    wanted: Callable[[set[str]], bool], avoid: int | None = None) -> int | None:
+        """The first position from ``position`` on whose pair is ``wanted`` and not leased to another
+        (nor at ``avoid``)."""
         for position in range(position, len(self.pairs)):
-            if self._leased_to_another(position, annotator, now):
+            if position == avoid or self._leased_to_another(position, annotator, now):
                 continue
             if wanted(self._labellers_at(position)):
                 return position

@@ -366,7 +366,9 @@ class Store:
         In order of preference:
 
         1. the pair this annotator already holds an unexpired lease on (a reload shows the same
-           pair; the lease is renewed, ``shown_at`` stays the first showing);
+           pair; the lease is renewed, ``shown_at`` stays the first showing), renewed to at most
+           ``db.pair_queue.LEASE_RENEWALS`` lease lengths after that showing: a pair kept that long unanswered
+           goes to others, and not back to its keeper for one lease length;
         2. the oldest pair nobody has labelled yet;
         3. the oldest pair other annotators labelled but this one did not.
 

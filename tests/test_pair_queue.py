@@ -7,17 +7,24 @@ import random
 
 import pytest
 
-from db.pair_queue import PairQueue
+from db.pair_queue import LEASE_RENEWALS, SHOWN_SECONDS, PairQueue
 
 T0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
+LEASE = 10.0
 
 
 def reference_next(pairs, labellers, leases, held, annotator, now, again):
     """The rule of ``Store.next_pair``, by scanning everything: the lease they hold, the pair whose
     answer they undid (even if leased to another), the oldest pair nobody labelled, the oldest pair
-    they did not label; never one leased to another, never theirs."""
-    if annotator in held and held[annotator].leased_until > now:
-        return held[annotator].pair_id
+    they did not label; never one leased to another, never theirs, and for one lease length not
+    the one whose lease they kept to its cap (LEASE_RENEWALS lease lengths) unanswered."""
+    avoid, lease_length = None, dt.timedelta(seconds=LEASE)
+    if annotator in held:
+        if held[annotator].leased_until > now:
+            return held[annotator].pair_id
+        cap = held[annotator].shown_at + LEASE_RENEWALS * lease_length
+        if held[annotator].leased_until >= cap and now < cap + lease_length:
+            avoid = held[annotator].pair_id
     undone = again.pop(annotator, None)
     if undone is not None and annotator not in labellers.get(undone, ()):
         return undone
@@ -28,7 +35,7 @@ def reference_next(pairs, labellers, leases, held, annotator, now, again):
 
     for wanted in (lambda p: not labellers.get(p), lambda p: annotator not in labellers.get(p, ())):
         for p, _, _ in pairs:
-            if wanted(p) and free(p):
+            if p != avoid and wanted(p) and free(p):
                 return p
     return None
 
@@ -49,7 +56,7 @@ def test_the_queue_hands_out_pairs_as_the_rule_says(seed):
         elif roll < 0.5:
             annotator = rng.choice(names)
             expected = reference_next(pairs, labellers, queue._leases, queue._held, annotator, now, again)
-            lease = queue.next_pair(annotator, now, lease_seconds=10.0)
+            lease = queue.next_pair(annotator, now, lease_seconds=LEASE)
             assert (lease.pair_id if lease else None) == expected, f"step {step}"
         elif roll < 0.55:  # someone undoes one of their answers
             annotator = rng.choice(names)
@@ -87,3 +94,59 @@ def test_an_undone_pair_comes_back_first_and_again_after_its_lease_lapses():
     assert queue.next_pair("bob", later, lease_seconds=10.0) is None
     queue.add_labels([(1, "alice")])
     assert queue.next_pair("alice", later, lease_seconds=10.0) is None
+
+
+def test_a_lease_renews_to_its_cap_and_then_rests_from_the_one_who_kept_it():
+    """Polling ``/next`` renews a lease only up to LEASE_RENEWALS lease lengths after the first
+    showing; then the pair goes to someone else, and its keeper gets another pair (or none) until
+    it has rested one lease length."""
+    queue = PairQueue()
+    queue.add_pairs([(1, 10, 11), (2, 12, 13)])
+    second = dt.timedelta(seconds=1)
+    ends = []
+    for t in range(0, int(LEASE_RENEWALS * LEASE), 5):  # a client that never answers, polling every 5 s
+        lease = queue.next_pair("hoarder", T0 + t * second, lease_seconds=LEASE)
+        assert lease.pair_id == 1 and lease.shown_at == T0
+        ends.append(lease.leased_until)
+    assert max(ends) == T0 + LEASE_RENEWALS * LEASE * second  # never past the cap
+    capped = T0 + (LEASE_RENEWALS * LEASE + 1) * second
+    assert queue.next_pair("alice", capped, lease_seconds=LEASE).pair_id == 1  # free for others now
+    assert queue.next_pair("hoarder", capped, lease_seconds=LEASE).pair_id == 2  # and not the keeper's
+    queue.add_labels([(2, "hoarder")])
+    queue.add_labels([(1, "alice")])
+    queue.add_pairs([(3, 14, 15)])
+    fresh = queue.next_pair("bob", capped, lease_seconds=LEASE)
+    assert fresh.pair_id == 3 and fresh.leased_until == capped + LEASE * second
+
+
+def test_the_keeper_gets_nothing_while_its_capped_pair_rests_then_gets_it_back():
+    queue = PairQueue()
+    queue.add_pairs([(1, 10, 11)])
+    second = dt.timedelta(seconds=1)
+    for t in range(0, int(LEASE_RENEWALS * LEASE), 5):
+        queue.next_pair("hoarder", T0 + t * second, lease_seconds=LEASE)
+    cap = T0 + LEASE_RENEWALS * LEASE * second
+    assert queue.next_pair("hoarder", cap, lease_seconds=LEASE) is None
+    assert queue.next_pair("hoarder", cap + (LEASE - 1) * second, lease_seconds=LEASE) is None
+    again = queue.next_pair("hoarder", cap + LEASE * second, lease_seconds=LEASE)
+    assert again.pair_id == 1 and again.shown_at == cap + LEASE * second  # a fresh showing
+
+
+def test_names_that_got_nothing_leave_no_state_and_old_showings_are_dropped():
+    import sys
+
+    queue = PairQueue()
+    queue.add_pairs([(1, 10, 11)])
+    queue.add_labels([(1, "alice")])
+    queue.next_pair("bob", T0, lease_seconds=LEASE)  # bob holds the only pair alice did not... label
+    state = [queue._labelled_from, queue._held, queue._leases, queue._shown, queue._again]
+    before = [len(part) for part in state]
+    for i in range(100_000):  # nothing left for them: 204s
+        assert queue.next_pair(f"visitor-{i}", T0 + dt.timedelta(microseconds=i), lease_seconds=LEASE) is None
+    assert [len(part) for part in state] == before
+    assert sys.getsizeof(queue._labelled_from) < 1_000
+    later = T0 + dt.timedelta(seconds=SHOWN_SECONDS + LEASE + 1)
+    queue.next_pair("carol", later, lease_seconds=LEASE)  # a hand-out sweeps what no hand-out needs
+    assert queue.shown_at(1, "bob") is None and "bob" not in queue._held
+    assert [lease.annotator for lease in queue._leases.values()] == ["carol"]
+    assert queue.next_pair("bob", later, lease_seconds=LEASE) is None  # carol holds it now
