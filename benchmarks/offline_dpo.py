@@ -20,7 +20,7 @@ steps per label, ``hidden``/``layers``/``arch`` (mlp or conv) of π_U, ``wd`` (A
 ``lam`` (λ as it enters the logit; 0: dipper-no-v), ``ref`` (behaviour or none), ``alpha`` (α of
 eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π_U), ``eps``
 (--label-smoothing), ``ils`` (--higher-init-log-std), ``bonus`` (--higher-goal-bonus, plan), ``straight`` (1:
---higher-plan-straight), ``reach`` (--higher-plan-reach). ``oracle`` alone is
+--higher-plan-straight), ``reach`` (--higher-plan-reach), ``value`` (1: --higher-plan-value). ``oracle`` alone is
 the shortest-path waypoints; ``greedy=M`` (with ``widen``) is what the labels ask for, fitted perfectly:
 at each higher-level step it tries π_U's mean and M − 1 draws with log σ + widen for k steps each
 (the physics state put back after each, as a branch) and keeps the subgoal the scripted teacher's
@@ -56,7 +56,7 @@ from trainer.train import CHECKPOINT, ORACLE_CELLS, PreferenceDataset, Trainer, 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
             "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0, "bc": 0, "bc_oracle": 0, "arch": "mlp",
-            "ils": -1.0, "bonus": 3.0, "straight": 0, "reach": 0}
+            "ils": -1.0, "bonus": 3.0, "straight": 0, "reach": 0, "value": 0}
 
 
 def parse_fit(spec: str) -> dict:
@@ -103,7 +103,8 @@ def fresh_policy(trainer: Trainer, fit: dict, seed: int) -> None:
                                          alpha=fit["alpha"], dpo_anchor_tau=fit["tau"], label_smoothing=fit["eps"],
                                          higher_hidden=fit["hidden"], higher_layers=fit["layers"], higher_arch=fit["arch"],
                                          higher_init_log_std=fit["ils"], higher_goal_bonus=fit["bonus"],
-                                         higher_plan_straight=bool(fit["straight"]), higher_plan_reach=int(fit["reach"]))
+                                         higher_plan_straight=bool(fit["straight"]), higher_plan_reach=int(fit["reach"]),
+                                         higher_plan_value=bool(fit["value"]))
     trainer.policy = trainer.new_policy(trainer.policy.input_dim)
     trainer.policy_optimizer = torch.optim.AdamW(trainer.policy.parameters(), lr=fit["lr"], weight_decay=fit["wd"])
     trainer.anchor_policy = copy.deepcopy(trainer.policy).requires_grad_(False) if fit["kl"] > 0 else None

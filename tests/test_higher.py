@@ -315,3 +315,47 @@ def test_plan_reach_proposes_only_the_goal_or_cells_near_the_gripper():
     env.close()
     with pytest.raises(ConfigError, match="--higher-plan-reach 3"):
         TrainConfig(env="maze", higher_plan_reach=3).validate()
+
+
+def test_plan_value_channel_is_the_primitives_value_of_each_cell_it_may_propose(tmp_path):
+    """``--higher-plan-value``: the cell network's last input is V_L^k(s, cell)·(1 − γ) of the live
+    primitive on the proposable cells (the goal's: the goal itself), 0 elsewhere; π_U's KL anchor
+    reads the same primitive; a DPO step runs; without --higher-plan-reach it is refused."""
+    import copy
+
+    from db import Store
+    from trainer.config import ConfigError, TrainConfig
+    from trainer.higher import WALL_LOGIT
+    from trainer.sac import SACConfig
+    from trainer.train import Trainer
+
+    config = TrainConfig(algo="dipper-feasible", run_dir=str(tmp_path), higher_arch="plan", pairing="branch",
+                         higher_plan_reach=2, higher_plan_value=True, holdout_share=0.0, torch_threads=1,
+                         lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+                         higher_hidden=16, higher_layers=1, higher_batch_size=8)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    planner = trainer.policy.planner
+    seen = []
+    planner.head.register_forward_pre_hook(lambda module, args: seen.append(args[0]))
+    obs = trainer.env.reset(seed=3)[0]
+    raw = torch.as_tensor(np.concatenate([obs["observation"], obs["desired_goal"]]), dtype=torch.float32)[None]
+    log_p, points = planner(raw)
+    value = seen[-1][0, -1].flatten()
+    proposable = log_p[0] > WALL_LOGIT / 2
+    assert value[~proposable].abs().max() == 0 and 3 <= int(proposable.sum()) < 40
+    expected = trainer.lower.value(np.repeat(obs["observation"][None], int(proposable.sum()), 0),
+                                   points[0, proposable].numpy()) * (1 - config.lower.gamma)
+    torch.testing.assert_close(value[proposable], expected.float())
+    with torch.no_grad():  # the primitive changes: the channel follows, in π_U and in its deep-copied anchor
+        for param in trainer.lower.critic.parameters():
+            param.add_(0.5)
+    anchor = copy.deepcopy(trainer.policy)
+    assert anchor.planner.value is planner.value
+    planner(raw)
+    assert not torch.allclose(seen[-1][0, -1].flatten()[proposable], value[proposable])
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.dpo_updates > 0
+    trainer.store.close()
+    with pytest.raises(ConfigError, match="--higher-plan-value"):
+        TrainConfig(env="maze", higher_arch="plan", higher_plan_value=True).validate()

@@ -132,6 +132,10 @@ class TrainConfig:
     """--higher-arch plan: π_U proposes only the goal or a free cell within this many maze steps of
     the gripper (a subgoal range about the state, as HIRO bounds its subgoals; the k-step chase's
     reach), so its draws are the local alternatives a waypoint is found among; 0: any free cell"""
+    higher_plan_value: bool = False
+    """--higher-arch plan with --higher-plan-reach: give the per-cell network the primitive's own
+    V_L^k(s, cell) (scaled by 1 − γ into [−1, 0]) for every cell π_U may propose: eq. 9's reference
+    π_ref ∝ exp(m V_L^k) as an input, so π_U can tell where the primitive would get stuck"""
     higher_goal_bonus: float = 3.0
     """--higher-arch plan: the goal cell's logit above the other cells' at the start (the mode is the
     goal whatever it is; 3 draws the goal's cell about 1 time in 4 and another free cell otherwise)"""
@@ -225,6 +229,9 @@ class TrainConfig:
         if self.higher_plan_reach and self.higher_arch != "plan":
             raise ConfigError(f"--higher-plan-reach {self.higher_plan_reach} bounds the plan π_U's cells; add "
                               "--higher-arch plan (maze) or drop it")
+        if self.higher_plan_value and (self.higher_arch != "plan" or self.higher_plan_reach <= 0):
+            raise ConfigError("--higher-plan-value evaluates V_L^k on the cells the plan π_U may propose; add "
+                              "--higher-arch plan --higher-plan-reach R (3 is about a k-step chase) or drop it")
         if self.higher_plan_straight and self.higher_arch != "plan":
             raise ConfigError("--higher-plan-straight is a feature of --higher-arch plan's cell network; add "
                               "--higher-arch plan (maze) or drop it")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -65,6 +66,22 @@ class MazeEncoder(nn.Module):
         return self.head(self.conv(image).flatten(1)).reshape(*batch, self.out_dim)
 
 
+class SharedValue:
+    """The lower level's V_L^k(s, g) as the plan π_U's value channel reads it (``--higher-plan-value``):
+    a callable that ``copy.deepcopy`` shares instead of copying, so π_U's KL anchor (a deep copy of
+    π_U) reads the same, current primitive, and π_U's ``state_dict`` holds none of it."""
+
+    def __init__(self, value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], scale: float):
+        self.value, self.scale = value, scale
+
+    def __call__(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.value(obs, goal) * self.scale
+
+    def __deepcopy__(self, memo: dict) -> "SharedValue":
+        return self
+
+
 class MazePlanner(nn.Module):
     """π_U's choice among the maze's free cells (``--higher-arch plan``, maze only).
 
@@ -76,7 +93,9 @@ class MazePlanner(nn.Module):
     What π_U learns is which cell to propose: a per-cell network (1×1 convolutions, so one rule for
     every cell of every maze) turns [d to the gripper, d to the goal] (with ``straight_line``, also the
     gripper's straight-line distance to the cell: a cell whose maze steps exceed it lies behind a
-    wall) into a logit; walls are never
+    wall; with ``value``, the primitive's own V_L^k(s, cell), what it expects of chasing that cell:
+    eq. 9's reference π_ref ∝ exp(m V_L^k) made an input, so π_U can see where the primitive gets
+    stuck) into a logit; walls are never
     proposed (with ``reach``, nor cells more than that many maze steps from the gripper, bar the
     goal's); the goal's cell stands for the goal itself. ``SubgoalPolicy`` makes π_U a categorical
     over the cells' points. At initialisation the goal's cell has a logit ``goal_bonus`` above the rest,
@@ -85,7 +104,7 @@ class MazePlanner(nn.Module):
 
     def __init__(self, grid_shape: tuple[int, int], grid_origin: np.ndarray, cell_size: float, state_dim: int,
                  hidden: int = 32, iterations: int = 40, gamma: float = 0.9, goal_bonus: float = 3.0,
-                 straight_line: bool = False, reach: int = 0):
+                 straight_line: bool = False, reach: int = 0, value: SharedValue | None = None):
         super().__init__()
         rows, cols = grid_shape
         centres = np.stack(np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij"), -1)
@@ -94,7 +113,10 @@ class MazePlanner(nn.Module):
         self.register_buffer("origin", torch.as_tensor(np.asarray(grid_origin, np.float32)))
         self.grid_shape, self.state_dim, self.cell_size = (rows, cols), state_dim, float(cell_size)
         self.iterations, self.gamma, self.straight_line, self.reach = iterations, gamma, straight_line, reach
-        channels = 3 if straight_line else 2
+        if value is not None and reach <= 0:
+            raise ValueError("the value channel needs reach > 0: V_L is evaluated on the cells π_U may propose")
+        self.value = value
+        channels = 2 + straight_line + (value is not None)
         self.head = nn.Sequential(nn.Conv2d(channels, hidden, 1), nn.ReLU(), nn.Conv2d(hidden, hidden, 1), nn.ReLU(),
                                   nn.Conv2d(hidden, 1, 1))
         nn.init.uniform_(self.head[-1].weight, -1e-3, 1e-3)
@@ -149,14 +171,19 @@ class MazePlanner(nn.Module):
             # steps it says which cells lie in the open (steps ≈ distance) and which behind a wall
             channels.append((torch.linalg.vector_norm(self.centres[None] - raw[:, None, :2], dim=-1)
                              / self.cell_size).reshape(-1, rows, cols))
-        features = torch.stack(channels, 1) / 10.0  # (B, 2 or 3, H, W)
-        logits = self.head(features).flatten(1) + self.goal_bonus * F.one_hot(goal, rows * cols)
         proposable = free > 0.5
         if self.reach > 0:  # --higher-plan-reach: the goal or a cell the gripper is at most ``reach`` maze steps from
             proposable &= (channels[0].flatten(1) <= self.reach + 0.5) | F.one_hot(goal, rows * cols).bool()
-        logits = logits.masked_fill(~proposable, WALL_LOGIT)
         points = torch.cat([self.centres.expand(len(goal), -1, -1), raw[:, None, -1:].expand(-1, rows * cols, 1)], -1)
         points[rows_, goal] = raw[:, -3:]
+        features = torch.stack(channels, 1) / 10.0  # (B, 2 or 3, H, W)
+        if self.value is not None:  # --higher-plan-value: V_L^k(s, cell)·(1 − γ) in [−1, 0], on proposable cells only
+            row, cell = proposable.nonzero(as_tuple=True)
+            value = torch.zeros(len(goal), rows * cols)
+            value[row, cell] = self.value(raw[row, :-3], points[row, cell])
+            features = torch.cat([features, value.reshape(-1, 1, rows, cols)], 1)
+        logits = self.head(features).flatten(1) + self.goal_bonus * F.one_hot(goal, rows * cols)
+        logits = logits.masked_fill(~proposable, WALL_LOGIT)
         return torch.log_softmax(logits, -1), points
 
 

@@ -26,7 +26,7 @@ import torch
 from db import Segment, Store
 from trainer.config import LABEL_LEARNERS, PAIRLESS, ConfigError, TrainConfig
 from trainer.demos import DEMO_FILE, record_demo
-from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SubgoalPolicy
+from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SharedValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
 from trainer.run_lock import hold_run_dir
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
@@ -268,6 +268,10 @@ class Trainer:
         self.last_losses: dict[str, float] = {}
         self.last_eval: dict[str, float] = {}
 
+    def plan_value(self) -> SharedValue:
+        """``--higher-plan-value``: the primitive's V_L^k(s, g)·(1 − γ), read live by π_U's cell network."""
+        return SharedValue(self.lower.value, 1.0 - self.config.lower.gamma)
+
     def new_policy(self, input_dim: int) -> SubgoalPolicy:
         """π_U as ``--higher-hidden``, ``--higher-layers``, ``--higher-arch`` and ``--higher-init-log-std`` make it."""
         config, unwrapped = self.config, self.env.unwrapped
@@ -277,7 +281,7 @@ class Trainer:
             encoder = MazeEncoder(*grid)
         if config.higher_arch == "plan":
             planner = MazePlanner(*grid, goal_bonus=config.higher_goal_bonus, straight_line=config.higher_plan_straight,
-                                  reach=config.higher_plan_reach)
+                                  reach=config.higher_plan_reach, value=self.plan_value() if config.higher_plan_value else None)
         return SubgoalPolicy(input_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
                              init_log_std=config.higher_init_log_std, encoder=encoder, planner=planner)
 
