@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -32,23 +33,45 @@ def modes(run_dir: Path, episodes: int, seed: int, oracle: bool = False) -> dict
     if trainer.config.env != "maze":
         raise SystemExit(f"{run_dir} is a {trainer.config.env} run; this script reads the maze's shortest paths")
     env = trainer.task.make()
-    at_goal, toward, off_oracle, success = [], [], [], []
+    at_goal, toward, off_oracle, success, p_goal, p_toward = [], [], [], [], [], []
+    propose, seen = trainer.propose_subgoal, []
+
+    def recording(obs, explore, env=None, **kwargs):  # π_U's categorical at each step, beside its mode
+        seen.append(trainer.higher_inputs(obs["observation"], obs["desired_goal"]))
+        return propose(obs, explore, env=env, **kwargs)
+
+    trainer.propose_subgoal = recording
     for i in range(episodes):
         obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+        seen.clear()
         episode = trainer.run_episode(env, obs, explore=False)
         maze = env.unwrapped
         steps = maze.goal_steps()
-        for subgoal, gripper in zip(episode.subgoals, episode.achieved[:: trainer.k]):
+        for subgoal, gripper, inputs in zip(episode.subgoals, episode.achieved[:: trainer.k], seen):
             cells = np.clip(maze.point_cell(np.stack([subgoal, gripper])), 0, np.array(steps.shape) - 1)
             (s_sub, s_grip) = steps[tuple(cells.T)]
             at_goal.append(float(np.linalg.norm(subgoal - episode.desired_goal) < 1e-3))
             toward.append(float(0 <= s_sub < s_grip))
             off_oracle.append(float(np.linalg.norm(subgoal[:2] - maze.waypoint(gripper, ORACLE_CELLS)[:2])))
+            if trainer.policy.planner is not None:  # where π_U's mass is, not only its mode
+                with torch.no_grad():
+                    prob, points, _ = trainer.policy._cells(inputs[None])
+                prob, points = prob[0].exp().numpy(), points[0].numpy()
+                goal_cell = np.linalg.norm(points - episode.desired_goal, axis=-1) < 1e-3
+                grid = np.clip(maze.point_cell(points), 0, np.array(steps.shape) - 1)
+                cell_steps = steps[tuple(grid.T)]
+                p_goal.append(float(prob[goal_cell].sum()))
+                p_toward.append(float(prob[~goal_cell & (cell_steps >= 0) & (cell_steps < s_grip)].sum()))
         success.append(float(episode.success))
     env.close()
     result = {"run": run_dir.name, "episodes": episodes, "success_rate": float(np.mean(success)),
               "mode_is_goal": float(np.mean(at_goal)), "toward_goal": float(np.mean(toward)),
               "distance_to_oracle_m": float(np.mean(off_oracle)), "subgoals": len(at_goal)}
+    if p_goal:  # π_U's probability of the goal, of the other cells nearer the goal than the gripper, and how
+        # often the mode is the goal while most of the mass is elsewhere (an argmax over cells hides it)
+        p_goal_, at_goal_ = np.asarray(p_goal), np.asarray(at_goal, bool)
+        result.update(p_goal=float(p_goal_.mean()), p_other_toward_goal=float(np.mean(p_toward)),
+                      mode_goal_with_p_goal_below_half=float(np.mean(at_goal_ & (p_goal_ < 0.5))))
     if oracle:  # the same primitive under the oracle's waypoints, on the same mazes: its ceiling
         trainer.config.algo = "oracle"
         result["oracle_success_rate"] = trainer.evaluate(episodes, seed)["success_rate"]
