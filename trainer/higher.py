@@ -146,19 +146,25 @@ class MazePlanner(nn.Module):
         floor = self.gamma ** self.iterations
         return torch.log(v.clamp_min(floor)) / math.log(self.gamma)
 
-    def _steps(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The free cells (B, H·W; the goal's counts as free), the goal's cell (B,) and the maze steps
-        (2B, H, W): rows [:B] from the gripper's cell, rows [B:] from the goal's."""
+    def _cells_of(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The free cells (B, H·W; the goal's counts as free), the gripper's and the goal's cells (B,)."""
         rows, cols = self.grid_shape
         walls = raw[:, self.state_dim : self.state_dim + rows * cols].reshape(-1, rows, cols)
         grip, goal = self._cell_index(raw[:, :2]), self._cell_index(raw[:, -3:-1])
         free = (1.0 - walls).reshape(-1, rows * cols)
         free[torch.arange(len(goal)), goal] = 1.0  # a goal inside a wall is still where distances lead
-        return free, goal, self.maze_steps(free.reshape(-1, rows, cols).repeat(2, 1, 1), torch.cat([grip, goal]))
+        return free, grip, goal
+
+    def _steps(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The free cells, the goal's cell (B,) and the maze steps (2B, H, W): rows [:B] from the
+        gripper's cell, rows [B:] from the goal's."""
+        free, grip, goal = self._cells_of(raw)
+        return free, goal, self.maze_steps(free.reshape(-1, *self.grid_shape).repeat(2, 1, 1), torch.cat([grip, goal]))
 
     def gripper_steps(self, raw: torch.Tensor) -> torch.Tensor:
         """(B, H·W) maze steps from the gripper's cell to every cell (``iterations`` where unreached)."""
-        return self._steps(raw)[2][: len(raw)].flatten(1)
+        free, grip, _ = self._cells_of(raw)
+        return self.maze_steps(free.reshape(-1, *self.grid_shape), grip).flatten(1)
 
     def forward(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-probabilities (B, H·W) of the cells and their points (B, H·W, 3) (the goal's cell: the
