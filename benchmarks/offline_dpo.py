@@ -51,12 +51,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from db import Store  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
+from trainer.teacher import ScriptedTeacher  # noqa: E402
 from trainer.train import CHECKPOINT, ORACLE_CELLS, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
             "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0, "bc": 0, "bc_oracle": 0, "arch": "mlp",
-            "ils": -1.0, "bonus": 3.0, "straight": 0, "reach": 0, "value": 0}
+            "ils": -1.0, "bonus": 3.0, "straight": 0, "reach": 0, "value": 0, "gen": "pool", "gen_h": 1}
+GENERATED = ("pool", "near", "waypoint", "list")
+"""``gen``: where the labels come from. ``pool`` the stored runs'; the others are made here by the
+scripted teacher on training mazes, from states of the untrained π_U's rollouts (``generated_labels``)."""
 
 
 def parse_fit(spec: str) -> dict:
@@ -68,7 +72,9 @@ def parse_fit(spec: str) -> dict:
         key, _, value = item.partition("=")
         if key not in DEFAULTS:
             raise SystemExit(f"unknown fit key {key!r} in {spec!r}; use {', '.join(DEFAULTS)} (or the word oracle)")
-        fit[key] = value if key in ("ref", "arch") else type(DEFAULTS[key])(float(value))
+        fit[key] = value if key in ("ref", "arch", "gen") else type(DEFAULTS[key])(float(value))
+    if fit["gen"] not in GENERATED:
+        raise SystemExit(f"gen={fit['gen']!r} in {spec!r}: use one of {', '.join(GENERATED)}")
     return fit
 
 
@@ -159,6 +165,79 @@ def recorded_oracle(trainer: Trainer):
 
     oracle.picked = []
     return oracle
+
+
+def one_step_segment(trainer: Trainer, env, obs: dict, subgoal: np.ndarray, horizon: int):
+    """The segment of chasing ``subgoal`` from ``obs`` for k steps (deterministic primitive), then the
+    goal for ``horizon`` − 1 more periods, judged by the teacher over all of them; the physics state
+    is put back. As a DPO segment it holds the first step only (its choice is what is compared)."""
+    saved = env.unwrapped.get_replay_state()
+    start, achieved, replay, rewards = obs, None, None, 0.0
+    for h in range(horizon):
+        target = subgoal if h == 0 else obs["desired_goal"]
+        before = obs["achieved_goal"]
+        obs, _, trace = trainer.chase(env, obs, np.asarray(target, np.float32), explore=False, raw=True)
+        reached = np.asarray([before, *(t[1] for t in trace)], np.float32)
+        rewards += float(trainer.task.progress(env, reached[None])[0])
+        if h == 0:
+            achieved, replay = reached, np.asarray([saved, *(t[3] for t in trace)], np.float32)
+    env.unwrapped.set_replay_state(start["observation"][trainer.state_dim:], start["desired_goal"], saved)
+    with torch.no_grad():
+        logp = float(trainer.policy.log_prob(trainer.higher_inputs(start["observation"], start["desired_goal"]),
+                                             torch.as_tensor(subgoal, dtype=torch.float32), None))
+    episode = argparse.Namespace(desired_goal=start["desired_goal"], context=start["observation"][trainer.state_dim:],
+                                 state=start["observation"][None, : trainer.state_dim])
+    segment = trainer.segment(episode, 0, np.asarray(subgoal, np.float32)[None], achieved[None], replay[None],
+                              np.array([logp], np.float32))
+    segment.step_rewards = np.array([rewards], np.float32)
+    return segment
+
+
+def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: int) -> PreferenceDataset:
+    """``n`` labels the scripted teacher gives, on training mazes, to pairs of one-step segments
+    from one state: ``near`` the goal against a free cell drawn within 3 maze steps of the gripper
+    (as ``--branch-against mode --branch-near 3``); ``waypoint`` the goal against the oracle's
+    waypoint; ``list`` the goal and two such cells, all three pairs. The states are those of the
+    untrained π_U's rollouts (it proposes the goal), the primitive exploring so that they vary,
+    at 3 higher-level steps of each episode. ``horizon`` > 1 judges each side over that many periods
+    (the first subgoal, then the goal)."""
+    from trainer.envs.maze import bfs_steps
+    from trainer.teacher import TeacherConfig
+
+    teacher, rng, env = ScriptedTeacher(TeacherConfig(), seed), np.random.default_rng(seed), trainer.task.make()
+    data, episode = PreferenceDataset(), 0
+    answer = {"left": 1.0, "right": 0.0, "equal": 0.5}
+
+    def near(obs):
+        unwrapped = env.unwrapped
+        steps = bfs_steps(unwrapped.maze, tuple(int(v) for v in unwrapped.point_cell(obs["achieved_goal"])))
+        cells = np.argwhere((steps >= 1) & (steps <= 3))
+        cell = cells[rng.integers(len(cells))]
+        return np.array([*unwrapped.cell_center(cell), obs["achieved_goal"][2]], np.float32)
+
+    while len(data) < n:
+        obs, _ = env.reset(seed=20_000 * (seed + 1) + episode)
+        episode += 1
+        branch_steps = set(rng.choice(trainer.higher_steps - horizon + 1, size=3, replace=False).tolist())
+        for step in range(trainer.higher_steps):
+            if step in branch_steps:
+                goal = obs["desired_goal"].astype(np.float32)
+                if design == "waypoint":
+                    options = [goal, np.clip(env.unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS),
+                                             trainer.subgoal_low, trainer.subgoal_high).astype(np.float32)]
+                else:
+                    options = [goal] + [near(obs) for _ in range(1 if design == "near" else 2)]
+                segments = [one_step_segment(trainer, env, obs, g, horizon) for g in options]
+                for a in range(len(segments)):
+                    for b in range(a + 1, len(segments)):
+                        first, second = (segments[a], segments[b]) if rng.random() < 0.5 else (segments[b], segments[a])
+                        label = teacher.label(first.step_rewards, second.step_rewards)
+                        if len(data) < n:
+                            data.add(first, second, answer[label])
+            subgoal = trainer.propose_subgoal(obs, False, env=env)[0]
+            obs, _, _ = trainer.chase(env, obs, subgoal, explore=True)
+    env.close()
+    return data
 
 
 def planner_picks(trainer: Trainer, fit: dict, episodes: int, first_seed: int) -> tuple[torch.Tensor, ...]:
@@ -264,7 +343,11 @@ def main() -> None:
                 rng = np.random.default_rng(p)
                 n = min(int(fit["n"]), len(pool))
                 trainer.preferences = PreferenceDataset()
-                extend(trainer.preferences, pool, rng.choice(len(pool), size=n, replace=False))
+                if fit["gen"] == "pool":
+                    extend(trainer.preferences, pool, rng.choice(len(pool), size=n, replace=False))
+                else:
+                    n = int(fit["n"])
+                    trainer.preferences = generated_labels(trainer, fit["gen"], n, int(fit["gen_h"]), seed=p)
                 trainer.rng = rng
                 steps = 0 if fit["bc"] else int(n * fit["spl"])
                 for _ in range(steps):

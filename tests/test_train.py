@@ -251,6 +251,37 @@ def test_branch_pairs_compare_two_subgoals_tried_from_one_state(tmp_path):
     trainer.store.close()
 
 
+def test_branch_candidates_rank_distinct_cells_among_themselves(tmp_path):
+    """--branch-candidates 3 (plan π_U): at each of 2 branch steps, 3 cells, all different, are
+    chased from the saved state; each is paired with the episode's own step and with the other two:
+    3 + 3 pairs a step, every pair's two segments from that one state, no pair seen twice."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, branches_per_episode=2,
+                           branch_candidates=3, higher_arch="plan", branch_near=3, branch_against="mode"),
+                      Store.for_run(tmp_path))
+    trainer.train_episode()
+    assert trainer.store.counts() == {"segments": 2 + 6, "pairs": 12, "labels": 12}  # own steps + branches
+    assert trainer.env_steps == trainer.task.episode_steps + 6 * trainer.k
+    maze = trainer.env.unwrapped
+    by_step: dict[int, set] = {}
+    seen = set()
+    for pair_id in range(1, 13):
+        ids = trainer.store.pair(pair_id)
+        assert frozenset(ids) not in seen
+        seen.add(frozenset(ids))
+        first, second = (trainer.store.segment(i) for i in ids)
+        assert first.start_step == second.start_step
+        np.testing.assert_allclose(first.replay_states[0, 0], second.replay_states[0, 0], atol=1e-6)
+        cells = [tuple(int(v) for v in maze.point_cell(s.subgoals[0])) for s in (first, second)]
+        assert cells[0] != cells[1]
+        by_step.setdefault(first.start_step, set()).update(cells)
+    assert len(by_step) == 2 and all(len(cells) == 4 for cells in by_step.values())  # own + 3 distinct draws
+    trainer.store.close()
+    with pytest.raises(Exception, match="--branch-candidates must be in"):
+        TrainConfig(pairing="branch", branch_candidates=0).validate()
+    with pytest.raises(Exception, match="add --pairing branch"):
+        TrainConfig(branch_candidates=2).validate()
+
+
 def test_branch_against_mode_pairs_a_draw_with_what_pi_u_would_propose(tmp_path):
     """--branch-against mode: at each branch step the episode goes on with π_U's mode (the subgoal
     evaluation proposes there) and the branch is a draw; at every other step the episode draws."""

@@ -79,6 +79,11 @@ class TrainConfig:
     """branch pairing: higher-level steps per episode where, from the saved physics state, a second
     subgoal drawn from π_U is chased for k steps beside the one the episode goes on with; the two
     one-step segments are a pair (the branch's k steps count as env steps, not as replay)"""
+    branch_candidates: int = 1
+    """branch pairing: subgoals drawn and chased at each branch step (distinct cells with the plan
+    π_U). Each is paired with the episode's own subgoal there and, with more than one, every two of
+    them with each other too, so the labels rank π_U's alternatives among themselves (M + M(M − 1)/2
+    pairs a branch step), not only against what the episode did"""
     branch_widen: float = 0.0
     """branch pairing: nats added to π_U's log σ when the branch's subgoal is drawn, so a pair can
     compare π_U's own choice with a farther alternative (0: the same π_U)"""
@@ -241,6 +246,12 @@ class TrainConfig:
         if self.pairing == "branch" and self.segment_length not in (0, 1):
             raise ConfigError(f"--pairing branch compares one-step segments; drop --segment-length "
                               f"{self.segment_length} (or pass 1), or use --pairing same-start")
+        if not 1 <= self.branch_candidates <= 8:
+            raise ConfigError(f"--branch-candidates must be in [1, 8] (each costs k env steps per branch step); "
+                              f"got {self.branch_candidates}")
+        if self.branch_candidates > 1 and self.pairing != "branch":
+            raise ConfigError(f"--branch-candidates {self.branch_candidates} draws several branches per branch step; "
+                              "add --pairing branch or drop it")
         if not 1 <= self.branches_per_episode <= task.horizon // task.subgoal_period:
             raise ConfigError(f"--branches-per-episode must be in [1, {task.horizon // task.subgoal_period}] "
                               f"(the higher-level steps of a {self.env} episode); got {self.branches_per_episode}")

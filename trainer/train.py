@@ -364,20 +364,33 @@ class Trainer:
                           env.unwrapped.get_replay_state()))
         return obs, info, trace
 
-    def branch(self, env, obs: dict, step: int, noise_seed: int | None) -> Branch:
+    def branch(self, env, obs: dict, step: int, noise_seed: int | None, tried: list[np.ndarray] = ()) -> Branch:
         """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``; log σ raised by
         ``--branch-widen``; with ``--branch-near`` among the cells near the gripper), chase it for k steps from here and put the physics state back. Its
-        stored log-probability is π_U's own, DPO's reference (the policy that collected the pair)."""
+        stored log-probability is π_U's own, DPO's reference (the policy that collected the pair).
+        With the plan π_U the draw avoids the cells of the subgoals ``tried`` at this step (the
+        episode's own, the other ``--branch-candidates``; up to 20 redraws), so no pair compares a
+        cell with itself."""
         unwrapped = env.unwrapped
         saved = unwrapped.get_replay_state()
-        subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
-                                                near=self.config.branch_near)
+        for _ in range(20):
+            subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
+                                                    near=self.config.branch_near)
+            if not self.same_cell(subgoal, tried):
+                break
         with self.noise(noise_seed):
             _, _, trace = self.chase(env, obs, subgoal, explore=True, raw=True)
         unwrapped.set_replay_state(obs["observation"][self.state_dim :], obs["desired_goal"], saved)
         return Branch(step=step, subgoal=subgoal, behaviour_logp=logp,
                       achieved=np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32),
                       replay_states=np.asarray([saved, *(t[3] for t in trace)], np.float32))
+
+    def same_cell(self, subgoal: np.ndarray, tried: list[np.ndarray]) -> bool:
+        """Plan π_U: whether ``subgoal`` lies in the maze cell of one of ``tried`` (never, for other π_U)."""
+        if self.config.higher_arch != "plan" or not tried:
+            return False
+        cell = self.env.unwrapped.point_cell
+        return any(np.array_equal(cell(subgoal), cell(other)) for other in tried)
 
     def noise(self, seed: int | None):
         """The primitive's exploration noise drawn from ``seed`` (common random numbers), or as usual."""
@@ -389,9 +402,10 @@ class Trainer:
 
         ``explore`` draws the primitive's actions and the subgoals with exploration noise;
         ``explore_subgoals`` (higher-level step indices) restricts the subgoals drawn from π_U to
-        those steps, the others being π_U's mean. At each of ``branch_steps`` (branch pairing) a
-        second subgoal is first tried from the same state (``Trainer.branch``); with ``--twin-noise
-        common`` both chases of that step get the same primitive noise."""
+        those steps, the others being π_U's mean. At each of ``branch_steps`` (branch pairing) the
+        episode's own subgoal is proposed, then ``--branch-candidates`` others are tried from the same
+        state (``Trainer.branch``) before the episode chases its own; with ``--twin-noise common`` all
+        chases of that step get the same primitive noise."""
         unwrapped = env.unwrapped
         goal = obs["desired_goal"].copy()
         context = obs["observation"][self.state_dim :].copy()
@@ -402,11 +416,14 @@ class Trainer:
         for step in range(self.higher_steps):
             explore_here = explore and (explore_subgoals is None or step in explore_subgoals)
             noise_seed = None
+            subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here, env=env)
             if branch_steps and step in branch_steps:
                 common = self.config.twin_noise == "common"
                 noise_seed = int(self.rng.integers(2**31)) if common else None
-                branches.append(self.branch(env, obs, step, noise_seed))
-            subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here, env=env)
+                tried = [subgoal]
+                for _ in range(self.config.branch_candidates):
+                    branches.append(self.branch(env, obs, step, noise_seed, tried=tried))
+                    tried.append(branches[-1].subgoal)
             subgoals.append(subgoal)
             higher_actions.append(higher_action)
             logps.append(logp)
@@ -752,13 +769,15 @@ class Trainer:
 
     def collect_pairs(self, segments: list[Segment], branches: list[Segment]) -> None:
         """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first;
-        branch pairing: each branch with the episode's own step there (left and right drawn at random
-        in both); random pairing: a feedback round every feedback_every episodes. Pairless algos (flat): none."""
+        branch pairing: each branch with the episode's own step there, and two branches of one step
+        with each other (left and right drawn at random in both); random pairing: a feedback round every feedback_every episodes. Pairless algos (flat): none."""
         if self.pairless:
             return
         if self.config.pairing == "branch":
             own = {segment.start_step: segment for segment in segments}
-            pairs = [(own[b.start_step], b) for b in branches]
+            pairs = [(own[b.start_step], b) for b in branches]  # each branch against the episode's own step
+            for i, first in enumerate(branches):  # --branch-candidates: and every two tried at one step
+                pairs.extend((first, second) for second in branches[i + 1 :] if second.start_step == first.start_step)
             if pairs:
                 self.send_pairs([(a, b) if self.rng.random() < 0.5 else (b, a) for a, b in pairs])
             return
