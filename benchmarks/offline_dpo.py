@@ -193,6 +193,9 @@ def one_step_segment(trainer: Trainer, env, obs: dict, subgoal: np.ndarray, hori
     return segment
 
 
+GENERATED_CACHE: dict[tuple, PreferenceDataset] = {}
+
+
 def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: int) -> PreferenceDataset:
     """``n`` labels the scripted teacher gives, on training mazes, to pairs of one-step segments
     from one state: ``near`` the goal against a free cell drawn within 3 maze steps of the gripper
@@ -347,7 +350,10 @@ def main() -> None:
                     extend(trainer.preferences, pool, rng.choice(len(pool), size=n, replace=False))
                 else:
                     n = int(fit["n"])
-                    trainer.preferences = generated_labels(trainer, fit["gen"], n, int(fit["gen_h"]), seed=p)
+                    key = (fit["gen"], n, int(fit["gen_h"]), p)  # fits of one design share its labels
+                    if key not in GENERATED_CACHE:
+                        GENERATED_CACHE[key] = generated_labels(trainer, fit["gen"], n, int(fit["gen_h"]), seed=p)
+                    trainer.preferences = GENERATED_CACHE[key]
                 trainer.rng = rng
                 steps = 0 if fit["bc"] else int(n * fit["spl"])
                 for _ in range(steps):
