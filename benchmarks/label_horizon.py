@@ -105,7 +105,7 @@ def study(run_dir: Path, episodes: int, horizons: list[int], seed: int) -> dict:
                         tally[1] += diff < -EQUAL
                         tally[2] += 1
             proposal = trainer.propose_subgoal(obs, False, env=env)[0]  # the run's own π_U moves the episode on
-            obs, info, _ = trainer.chase(env, obs, proposal, explore=False)
+            obs, _, _ = trainer.chase(env, obs, proposal, explore=False)
         print(f"{run_dir.name}: maze {i + 1}/{episodes}", file=sys.stderr, flush=True)
     env.close()
     rows = {}
