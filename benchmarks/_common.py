@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import numpy as np
+
 
 def write_csv(path: Path, rows: list[dict]) -> None:
     """Write ``rows`` (dicts with the same keys) to ``path``, making its folder."""
@@ -14,3 +16,16 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         writer.writeheader()
         writer.writerows(rows)
     print(f"wrote {path}")
+
+
+def near_cell(env, rng: np.random.Generator, achieved: np.ndarray, reach: int) -> np.ndarray | None:
+    """Maze: the centre of a free cell drawn uniformly among those 1 to ``reach`` maze steps (BFS)
+    from the cell of ``achieved``, at its height (None when there is none)."""
+    from trainer.envs.maze import bfs_steps
+
+    unwrapped = env.unwrapped
+    steps = bfs_steps(unwrapped.maze, tuple(int(v) for v in unwrapped.point_cell(achieved)))
+    cells = np.argwhere((steps >= 1) & (steps <= reach))
+    if len(cells) == 0:
+        return None
+    return np.array([*unwrapped.cell_center(cells[rng.integers(len(cells))]), achieved[2]], np.float32)

@@ -36,7 +36,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from trainer.envs.maze import bfs_steps  # noqa: E402
+from _common import near_cell  # noqa: E402
 from trainer.teacher import TeacherConfig  # noqa: E402
 from trainer.train import EVAL_SEED_BASE, ORACLE_CELLS, load_run  # noqa: E402
 
@@ -56,17 +56,6 @@ def chase_path(trainer, env, obs: dict, firsts: list[np.ndarray], horizon: int, 
         distances.append(float(unwrapped.geodesic_distance(obs["achieved_goal"][None])[0]))
     unwrapped.set_replay_state(start["observation"][trainer.state_dim:], start["desired_goal"], saved)
     return np.asarray(distances)
-
-
-def near_cell(env, rng: np.random.Generator, achieved: np.ndarray, reach: int) -> np.ndarray | None:
-    unwrapped = env.unwrapped
-    cell = tuple(int(v) for v in unwrapped.point_cell(achieved))
-    steps = bfs_steps(unwrapped.maze, cell)
-    cells = np.argwhere((steps >= 1) & (steps <= reach))
-    if len(cells) == 0:
-        return None
-    pick = cells[rng.integers(len(cells))]
-    return np.array([*unwrapped.cell_center(pick), achieved[2]], np.float32)
 
 
 def study(run_dir: Path, episodes: int, horizons: list[int], seed: int) -> dict:

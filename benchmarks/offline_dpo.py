@@ -42,6 +42,7 @@ import dataclasses
 import json
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from _common import near_cell  # noqa: E402
 from db import Store  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
 from trainer.teacher import ScriptedTeacher  # noqa: E402
@@ -185,7 +187,7 @@ def one_step_segment(trainer: Trainer, env, obs: dict, subgoal: np.ndarray, hori
     with torch.no_grad():
         logp = float(trainer.policy.log_prob(trainer.higher_inputs(start["observation"], start["desired_goal"]),
                                              torch.as_tensor(subgoal, dtype=torch.float32), None))
-    episode = argparse.Namespace(desired_goal=start["desired_goal"], context=start["observation"][trainer.state_dim:],
+    episode = types.SimpleNamespace(desired_goal=start["desired_goal"], context=start["observation"][trainer.state_dim:],
                                  state=start["observation"][None, : trainer.state_dim])
     segment = trainer.segment(episode, 0, np.asarray(subgoal, np.float32)[None], achieved[None], replay[None],
                               np.array([logp], np.float32))
@@ -204,19 +206,11 @@ def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: 
     untrained π_U's rollouts (it proposes the goal), the primitive exploring so that they vary,
     at 3 higher-level steps of each episode. ``horizon`` > 1 judges each side over that many periods
     (the first subgoal, then the goal)."""
-    from trainer.envs.maze import bfs_steps
     from trainer.teacher import TeacherConfig
 
     teacher, rng, env = ScriptedTeacher(TeacherConfig(), seed), np.random.default_rng(seed), trainer.task.make()
     data, episode = PreferenceDataset(), 0
     answer = {"left": 1.0, "right": 0.0, "equal": 0.5}
-
-    def near(obs):
-        unwrapped = env.unwrapped
-        steps = bfs_steps(unwrapped.maze, tuple(int(v) for v in unwrapped.point_cell(obs["achieved_goal"])))
-        cells = np.argwhere((steps >= 1) & (steps <= 3))
-        cell = cells[rng.integers(len(cells))]
-        return np.array([*unwrapped.cell_center(cell), obs["achieved_goal"][2]], np.float32)
 
     while len(data) < n:
         obs, _ = env.reset(seed=20_000 * (seed + 1) + episode)
@@ -229,7 +223,7 @@ def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: 
                     options = [goal, np.clip(env.unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS),
                                              trainer.subgoal_low, trainer.subgoal_high).astype(np.float32)]
                 else:
-                    options = [goal] + [near(obs) for _ in range(1 if design == "near" else 2)]
+                    options = [goal] + [near_cell(env, rng, obs["achieved_goal"], 3) for _ in range(1 if design == "near" else 2)]
                 segments = [one_step_segment(trainer, env, obs, g, horizon) for g in options]
                 for a in range(len(segments)):
                     for b in range(a + 1, len(segments)):

@@ -376,7 +376,7 @@ class Trainer:
         for _ in range(20):
             subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
                                                     near=self.config.branch_near)
-            if not self.same_cell(subgoal, tried):
+            if not self.same_cell(env, subgoal, tried):
                 break
         with self.noise(noise_seed):
             _, _, trace = self.chase(env, obs, subgoal, explore=True, raw=True)
@@ -385,11 +385,11 @@ class Trainer:
                       achieved=np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32),
                       replay_states=np.asarray([saved, *(t[3] for t in trace)], np.float32))
 
-    def same_cell(self, subgoal: np.ndarray, tried: list[np.ndarray]) -> bool:
+    def same_cell(self, env, subgoal: np.ndarray, tried: list[np.ndarray]) -> bool:
         """Plan π_U: whether ``subgoal`` lies in the maze cell of one of ``tried`` (never, for other π_U)."""
         if self.config.higher_arch != "plan" or not tried:
             return False
-        cell = self.env.unwrapped.point_cell
+        cell = env.unwrapped.point_cell
         return any(np.array_equal(cell(subgoal), cell(other)) for other in tried)
 
     def noise(self, seed: int | None):
