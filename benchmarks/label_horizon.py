@@ -7,8 +7,8 @@ turn if each side of a branch pair were judged over H higher-level steps: the fi
 H − 1 more of a fixed continuation (the goal: what the untrained π_U proposes).
 
 For a finished maze run (its primitive frozen and deterministic, as ``dipper eval`` runs it), on
-``--episodes`` held-out mazes, the hierarchy that proposes the goal is rolled out; at each of its
-higher-level steps s_t the physics state is saved and, for every first subgoal below, the primitive
+``--episodes`` held-out mazes, the run's own hierarchy is rolled out (deterministic; a P run's π_U
+proposes the goal at most steps); at each of its higher-level steps s_t the physics state is saved and, for every first subgoal below, the primitive
 chases it for k steps and then the goal for H − 1 periods (the state put back after each):
 
 - ``goal``: the goal (what π_U proposes now);
@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from _common import near_cell  # noqa: E402
 from trainer.teacher import TeacherConfig  # noqa: E402
-from trainer.train import EVAL_SEED_BASE, ORACLE_CELLS, load_run  # noqa: E402
+from trainer.train import EVAL_SEED_BASE, load_run  # noqa: E402
 
 EQUAL = TeacherConfig().equal_threshold
 
@@ -71,8 +71,7 @@ def study(run_dir: Path, episodes: int, horizons: list[int], seed: int) -> dict:
         obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
         unwrapped = env.unwrapped
         goal_of = lambda o: o["desired_goal"]  # noqa: E731
-        waypoint_of = lambda o: np.clip(unwrapped.waypoint(o["achieved_goal"], ORACLE_CELLS),  # noqa: E731
-                                        trainer.subgoal_low, trainer.subgoal_high)
+        waypoint_of = lambda o: trainer.oracle_subgoal(o, env)  # noqa: E731
         for step in range(trainer.higher_steps):
             left = trainer.higher_steps - step
             in_goal_cell = np.array_equal(unwrapped.point_cell(obs["achieved_goal"]), unwrapped.point_cell(obs["desired_goal"]))

@@ -51,10 +51,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _common import near_cell  # noqa: E402
-from db import Store  # noqa: E402
+from db import Store, preference_probability  # noqa: E402
 from trainer.config import TrainConfig  # noqa: E402
-from trainer.teacher import ScriptedTeacher  # noqa: E402
-from trainer.train import CHECKPOINT, ORACLE_CELLS, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
+from trainer.teacher import ScriptedTeacher, TeacherConfig  # noqa: E402
+from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
@@ -160,8 +160,7 @@ def noisy(propose, noise: float, seed: int, trainer: Trainer):
 def recorded_oracle(trainer: Trainer):
     """``Trainer.propose_subgoal`` of ``--algo oracle``, keeping (observation, waypoint) as the greedy planner does."""
     def oracle(obs: dict, explore: bool, env=None, widen: float = 0.0):  # noqa: ARG001
-        waypoint = (env or trainer.env).unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
-        subgoal = np.clip(waypoint, trainer.subgoal_low, trainer.subgoal_high)
+        subgoal = trainer.oracle_subgoal(obs, env or trainer.env)
         oracle.picked.append((obs, subgoal))
         return subgoal, np.zeros_like(subgoal), 0.0
 
@@ -206,11 +205,8 @@ def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: 
     untrained π_U's rollouts (it proposes the goal), the primitive exploring so that they vary,
     at 3 higher-level steps of each episode. ``horizon`` > 1 judges each side over that many periods
     (the first subgoal, then the goal)."""
-    from trainer.teacher import TeacherConfig
-
     teacher, rng, env = ScriptedTeacher(TeacherConfig(), seed), np.random.default_rng(seed), trainer.task.make()
     data, episode = PreferenceDataset(), 0
-    answer = {"left": 1.0, "right": 0.0, "equal": 0.5}
 
     while len(data) < n:
         obs, _ = env.reset(seed=20_000 * (seed + 1) + episode)
@@ -220,17 +216,16 @@ def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: 
             if step in branch_steps:
                 goal = obs["desired_goal"].astype(np.float32)
                 if design == "waypoint":
-                    options = [goal, np.clip(env.unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS),
-                                             trainer.subgoal_low, trainer.subgoal_high).astype(np.float32)]
+                    options = [goal, trainer.oracle_subgoal(obs, env)]
                 else:
                     options = [goal] + [near_cell(env, rng, obs["achieved_goal"], 3) for _ in range(1 if design == "near" else 2)]
                 segments = [one_step_segment(trainer, env, obs, g, horizon) for g in options]
                 for a in range(len(segments)):
                     for b in range(a + 1, len(segments)):
                         first, second = (segments[a], segments[b]) if rng.random() < 0.5 else (segments[b], segments[a])
-                        label = teacher.label(first.step_rewards, second.step_rewards)
-                        if len(data) < n:
-                            data.add(first, second, answer[label])
+                        preference = preference_probability(teacher.label(first.step_rewards, second.step_rewards))
+                        if preference is not None and len(data) < n:  # a skip says nothing
+                            data.add(first, second, preference)
             subgoal = trainer.propose_subgoal(obs, False, env=env)[0]
             obs, _, _ = trainer.chase(env, obs, subgoal, explore=True)
     env.close()

@@ -336,8 +336,8 @@ class Trainer:
             subgoal = np.clip(goal, self.subgoal_low, self.subgoal_high).astype(np.float32)
             return subgoal, np.zeros_like(subgoal), 0.0
         if self.config.algo == "oracle":
-            waypoint = (env or self.env).unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
-            return np.clip(waypoint, self.subgoal_low, self.subgoal_high), np.zeros_like(waypoint), 0.0
+            waypoint = self.oracle_subgoal(obs, env or self.env)
+            return waypoint, np.zeros_like(waypoint), 0.0
         if self.config.algo == "hier":
             action = self.higher_sac.act(obs["observation"], goal, explore=explore).astype(np.float32)
             return self.hier_subgoal(action, obs["achieved_goal"]), action, 0.0
@@ -349,6 +349,12 @@ class Trainer:
             logp = float(self.policy.log_prob(inputs, subgoal, anchor_t))
         subgoal = subgoal.numpy()
         return subgoal, np.zeros_like(subgoal), logp
+
+    def oracle_subgoal(self, obs: dict, env) -> np.ndarray:
+        """``--algo oracle`` (maze): ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path to
+        the goal, in the subgoal box."""
+        waypoint = env.unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
+        return np.clip(waypoint, self.subgoal_low, self.subgoal_high)
 
     def chase(self, env, obs: dict, subgoal: np.ndarray, explore: bool, raw: bool = False) -> tuple[dict, dict, list]:
         """k primitive actions toward ``subgoal``: the last observation and info, and per action
