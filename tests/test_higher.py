@@ -94,6 +94,26 @@ def test_maze_encoder_draws_gripper_and_goal_where_they_are_and_sees_walls():
     env.close()
 
 
+def test_maze_planner_step_table_matches_value_iteration_on_every_row():
+    """The per-maze table the planning layer looks steps up in gives what value iteration gives, row
+    by row, for a batch mixing mazes (some repeated, cells cut off from the source, a cap of 5
+    iterations reached), and a planner with another cap gets its own table, not a cached one."""
+    from trainer.higher import MazePlanner, maze_step_table
+
+    rng = np.random.default_rng(3)
+    mazes = torch.as_tensor(rng.random((4, 10, 11)) > 0.35, dtype=torch.float32)
+    free = mazes[rng.integers(0, 4, 40)]
+    sources = torch.as_tensor(rng.integers(0, 110, 40))
+    for iterations in (5, 40):
+        planner = MazePlanner((10, 11), np.zeros(2), 0.05, state_dim=3, iterations=iterations)
+        direct = MazePlanner.value_iteration(free, sources, iterations, planner.gamma)
+        looked_up = planner.maze_steps(free, sources)
+        np.testing.assert_allclose(looked_up.numpy(), direct.numpy(), atol=1e-4)
+        assert float(looked_up.max()) == iterations  # walls and cut-off cells sit at the cap
+        assert 0 < float(direct[direct < iterations].max()) <= iterations
+    assert maze_step_table.cache_info().currsize >= 8  # 4 mazes × 2 caps, none shared
+
+
 def test_maze_planner_counts_maze_steps_as_bfs_does_and_never_proposes_a_wall():
     """``--higher-arch plan``: the fixed planning layer's steps from the goal are the maze's BFS
     steps (``goal_field``) on every reached cell; π_U starts at the goal (its mode, and nearly all

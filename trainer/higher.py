@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -82,6 +83,21 @@ class SharedValue:
         return self
 
 
+@functools.lru_cache(maxsize=4096)
+def maze_step_table(free_bits: bytes, grid_shape: tuple[int, int], iterations: int, gamma: float) -> np.ndarray:
+    """(H·W, H·W) maze steps between every two cells of one maze (``free_bits``: its free-cell mask,
+    ``np.packbits`` of the flat grid), rows the sources, whole numbers; read-only, cached per maze
+    (12 KB a maze as uint8: 4,096 mazes take 50 MB)."""
+    rows, cols = grid_shape
+    free = torch.as_tensor(np.unpackbits(np.frombuffer(free_bits, np.uint8))[: rows * cols], dtype=torch.float32)
+    cells = rows * cols
+    steps = MazePlanner.value_iteration(free.reshape(1, rows, cols).expand(cells, -1, -1), torch.arange(cells),
+                                        iterations, gamma)
+    table = steps.round().to(torch.uint8).reshape(cells, cells).numpy()
+    table.setflags(write=False)
+    return table
+
+
 class MazePlanner(nn.Module):
     """π_U's choice among the maze's free cells (``--higher-arch plan``, maze only).
 
@@ -131,20 +147,36 @@ class MazePlanner(nn.Module):
     @torch.no_grad()
     def maze_steps(self, free: torch.Tensor, sources: torch.Tensor) -> torch.Tensor:
         """(B, H, W) maze steps from each row's source cell (flat index) over ``free`` cells, capped at
-        ``iterations``: the fixed planning layer."""
+        ``iterations``: the fixed planning layer. A maze's steps from every source are computed once
+        (``maze_step_table``) and looked up after: the layer runs at every higher-level step and on
+        every row of every DPO batch, and was the larger part of a plan run's CPU time."""
+        batch, rows, cols = free.shape
+        masks = (free > 0.5).reshape(batch, -1).numpy()
+        out = np.empty((batch, rows * cols), np.float32)
+        keys = np.packbits(masks, axis=1)
+        sources = sources.numpy()
+        for i in range(batch):
+            out[i] = maze_step_table(keys[i].tobytes(), (rows, cols), self.iterations, self.gamma)[sources[i]]
+        return torch.from_numpy(out).reshape(batch, rows, cols)
+
+    @staticmethod
+    def value_iteration(free: torch.Tensor, sources: torch.Tensor, iterations: int, gamma: float) -> torch.Tensor:
+        """(B, H, W) maze steps by value iteration with the grid's 4-neighbour moves: v ← free · max(v,
+        γ · max over the neighbours of v) from v = 1 at the source, d = log v / log γ (``iterations``
+        where unreached)."""
         batch, rows, cols = free.shape
         v = torch.zeros(batch, rows * cols)
         v[torch.arange(batch), sources] = 1.0
         v = v.reshape(batch, rows, cols)
-        for _ in range(self.iterations):
+        for _ in range(iterations):
             padded = F.pad(v, (1, 1, 1, 1))
             neighbours = torch.stack([padded[:, :-2, 1:-1], padded[:, 2:, 1:-1], padded[:, 1:-1, :-2],
                                       padded[:, 1:-1, 2:]]).amax(0)
-            v, before = torch.maximum(v, self.gamma * neighbours) * free, v
+            v, before = torch.maximum(v, gamma * neighbours) * free, v
             if torch.equal(v, before):  # every reachable cell reached
                 break
-        floor = self.gamma ** self.iterations
-        return torch.log(v.clamp_min(floor)) / math.log(self.gamma)
+        floor = gamma ** iterations
+        return torch.log(v.clamp_min(floor)) / math.log(gamma)
 
     def _cells_of(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The free cells (B, H·W; the goal's counts as free), the gripper's and the goal's cells (B,)."""
