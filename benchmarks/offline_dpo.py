@@ -20,7 +20,9 @@ steps per label, ``hidden``/``layers``/``arch`` (mlp or conv) of π_U, ``wd`` (A
 ``lam`` (λ as it enters the logit; 0: dipper-no-v), ``ref`` (behaviour or none), ``alpha`` (α of
 eq. 15), ``tau`` (--dpo-anchor-tau; 1e-6 keeps the KL's anchor at the initial π_U), ``eps``
 (--label-smoothing), ``ils`` (--higher-init-log-std), ``bonus`` (--higher-goal-bonus, plan), ``straight`` (1:
---higher-plan-straight), ``reach`` (--higher-plan-reach), ``value`` (1: --higher-plan-value). ``oracle`` alone is
+--higher-plan-straight), ``reach`` (--higher-plan-reach), ``value`` (1: --higher-plan-value),
+``gen`` and ``gen_h`` (``GENERATED``), ``cands`` (with ``gen=list``: the near cells beside the goal,
+every two of them a pair). ``oracle`` alone is
 the shortest-path waypoints; ``greedy=M`` (with ``widen``) is what the labels ask for, fitted perfectly:
 at each higher-level step it tries π_U's mean and M − 1 draws with log σ + widen for k steps each
 (the physics state put back after each, as a branch) and keeps the subgoal the scripted teacher's
@@ -59,7 +61,7 @@ from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoin
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
             "greedy": 0, "widen": 1.0, "alpha": 1.0, "tau": 0.01, "eps": 0.0, "bc": 0, "bc_oracle": 0, "arch": "mlp",
-            "ils": -1.0, "bonus": 3.0, "straight": 0, "reach": 0, "value": 0, "gen": "pool", "gen_h": 1}
+            "ils": -1.0, "bonus": 3.0, "straight": 0, "reach": 0, "value": 0, "gen": "pool", "gen_h": 1, "cands": 2}
 GENERATED = ("pool", "near", "waypoint", "list")
 """``gen``: where the labels come from. ``pool`` the stored runs'; the others are made here by the
 scripted teacher on training mazes, from states of the untrained π_U's rollouts (``generated_labels``)."""
@@ -197,11 +199,12 @@ def one_step_segment(trainer: Trainer, env, obs: dict, subgoal: np.ndarray, hori
 GENERATED_CACHE: dict[tuple, PreferenceDataset] = {}
 
 
-def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: int) -> PreferenceDataset:
+def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: int,
+                     candidates: int = 2) -> PreferenceDataset:
     """``n`` labels the scripted teacher gives, on training mazes, to pairs of one-step segments
     from one state: ``near`` the goal against a free cell drawn within 3 maze steps of the gripper
     (as ``--branch-against mode --branch-near 3``); ``waypoint`` the goal against the oracle's
-    waypoint; ``list`` the goal and two such cells, all three pairs. The states are those of the
+    waypoint; ``list`` the goal and ``candidates`` such cells, every two of them a pair. The states are those of the
     untrained π_U's rollouts (it proposes the goal), the primitive exploring so that they vary,
     at 3 higher-level steps of each episode. ``horizon`` > 1 judges each side over that many periods
     (the first subgoal, then the goal)."""
@@ -218,7 +221,7 @@ def generated_labels(trainer: Trainer, design: str, n: int, horizon: int, seed: 
                 if design == "waypoint":
                     options = [goal, trainer.oracle_subgoal(obs, env)]
                 else:
-                    options = [goal] + [near_cell(env, rng, obs["achieved_goal"], 3) for _ in range(1 if design == "near" else 2)]
+                    options = [goal] + [near_cell(env, rng, obs["achieved_goal"], 3) for _ in range(1 if design == "near" else candidates)]
                 segments = [one_step_segment(trainer, env, obs, g, horizon) for g in options]
                 for a in range(len(segments)):
                     for b in range(a + 1, len(segments)):
@@ -339,9 +342,10 @@ def main() -> None:
                     extend(trainer.preferences, pool, rng.choice(len(pool), size=n, replace=False))
                 else:
                     n = int(fit["n"])
-                    key = (fit["gen"], n, int(fit["gen_h"]), p)  # fits of one design share its labels
+                    key = (fit["gen"], n, int(fit["gen_h"]), int(fit["cands"]), p)  # fits of one design share its labels
                     if key not in GENERATED_CACHE:
-                        GENERATED_CACHE[key] = generated_labels(trainer, fit["gen"], n, int(fit["gen_h"]), seed=p)
+                        GENERATED_CACHE[key] = generated_labels(trainer, fit["gen"], n, int(fit["gen_h"]), seed=p,
+                                                                candidates=int(fit["cands"]))
                     trainer.preferences = GENERATED_CACHE[key]
                 trainer.rng = rng
                 steps = 0 if fit["bc"] else int(n * fit["spl"])

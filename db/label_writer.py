@@ -62,6 +62,7 @@ class LabelWriter:
         self.commits = 0
         """Transactions committed so far (fewer than labels when requests came together)."""
         self.failures = 0
+        self.last_backoff_s = 0.0  # the wait before the last reopening of the connection
         """Times the writer's connection failed and was reopened (``_run``)."""
         self.last_error: tuple[float, str] | None = None  # (time.monotonic(), what) of the last failure
         self._in_flight: list[tuple[dict, Future]] = []  # the batch being stored
@@ -108,6 +109,7 @@ class LabelWriter:
         back-off; labels queued meanwhile wait and are stored then."""
         tries = 0
         while True:
+            commits = self.commits
             try:
                 self._connect_and_serve()
                 return
@@ -121,7 +123,10 @@ class LabelWriter:
                         done.set_exception(LabelStoreError(f"the store failed while storing it ({exc})"))
                 if self._closing:  # close() asked for the stop with this batch: no reopening
                     return
-                time.sleep(RETRY_SECONDS[min(tries, len(RETRY_SECONDS) - 1)])
+                if self.commits > commits:  # the connection stored labels before this: a new fault, the
+                    tries = 0  # first back-off again, not the longest one left over from an old fault
+                self.last_backoff_s = RETRY_SECONDS[min(tries, len(RETRY_SECONDS) - 1)]
+                time.sleep(self.last_backoff_s)
                 tries += 1
 
     def _connect_and_serve(self) -> None:

@@ -7,6 +7,7 @@ import threading
 import sqlalchemy.exc
 
 from db import Store
+from db.label_writer import RETRY_SECONDS
 
 
 def pair_in(store: Store, make_segment) -> int:
@@ -77,3 +78,24 @@ def test_a_failed_refusal_lookup_is_a_503_then_labels_flow_again(client, app, st
     assert fresh.status_code == 201  # the writer reopened its connection and goes on
     assert [(r.pair_id, r.preference) for r in store.label_records()] == [(pair_id, "left"), (other_pair, "equal")]
     assert writer.failures == 1
+
+
+def test_the_back_off_starts_over_once_labels_were_stored_again(client, app, store, seed, monkeypatch):
+    """Three faults, each after labels were stored again: each reopening waits the first back-off,
+    not one that grew with the faults of the past."""
+    _, pairs = seed(4)
+    writer = app.state.store._writer
+    refusal = writer._refusal
+
+    def broken_lookup(connection, row):
+        raise sqlalchemy.exc.OperationalError("select", {}, Exception("database disk image is malformed"))
+
+    for i, pair_id in enumerate(pairs[:3]):
+        assert client.post("/api/labels", json={"pair_id": pair_id, "annotator": "alice", "preference": "left"}).status_code == 201
+        monkeypatch.setattr(writer, "_refusal", broken_lookup)
+        again = client.post("/api/labels", json={"pair_id": pair_id, "annotator": "alice", "preference": "right"})
+        assert again.status_code == 503
+        monkeypatch.setattr(writer, "_refusal", refusal)
+        assert client.post("/api/labels", json={"pair_id": pairs[3], "annotator": f"bob{i}", "preference": "equal"}).status_code == 201
+        assert writer.failures == i + 1 and writer.last_backoff_s == RETRY_SECONDS[0]
+    assert len(store.label_records()) == 6
