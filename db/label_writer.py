@@ -62,8 +62,8 @@ class LabelWriter:
         self.commits = 0
         """Transactions committed so far (fewer than labels when requests came together)."""
         self.failures = 0
-        self.last_backoff_s = 0.0  # the wait before the last reopening of the connection
         """Times the writer's connection failed and was reopened (``_run``)."""
+        self.last_backoff_s = 0.0  # the wait before the last reopening of the connection
         self.last_error: tuple[float, str] | None = None  # (time.monotonic(), what) of the last failure
         self._in_flight: list[tuple[dict, Future]] = []  # the batch being stored
         self._closing = False  # the batch being stored came with close()'s stop

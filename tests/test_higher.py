@@ -111,7 +111,9 @@ def test_maze_planner_step_table_matches_value_iteration_on_every_row():
         np.testing.assert_allclose(looked_up.numpy(), direct.numpy(), atol=1e-4)
         assert float(looked_up.max()) == iterations  # walls and cut-off cells sit at the cap
         assert 0 < float(direct[direct < iterations].max()) <= iterations
-    assert maze_step_table.cache_info().currsize >= 8  # 4 mazes × 2 caps, none shared
+    key = np.packbits(mazes[0].reshape(-1).numpy() > 0.5).tobytes()
+    capped, full = (maze_step_table(key, (10, 11), cap, planner.gamma) for cap in (5, 40))
+    assert capped.max() == 5 and full.max() == 40 and (capped < full).any()  # one table per cap
 
 
 def test_maze_planner_counts_maze_steps_as_bfs_does_and_never_proposes_a_wall():
