@@ -21,30 +21,36 @@ class LabellerError(RuntimeError):
 def label_over_http(url: str, annotator: str, teacher: ScriptedTeacher, max_labels: int | None,
                     idle_timeout: float, poll: float = 0.2, on_label=None) -> int:
     """Label until ``max_labels`` are given or no pair came for ``idle_timeout`` seconds; returns the count."""
-    given = 0
     with httpx.Client(base_url=url.rstrip("/"), timeout=30.0) as client:
+        return label_pairs(client, annotator, teacher, max_labels, idle_timeout, poll, on_label)
+
+
+def label_pairs(client: httpx.Client, annotator: str, teacher: ScriptedTeacher, max_labels: int | None,
+                idle_timeout: float, poll: float = 0.2, on_label=None) -> int:
+    """``label_over_http`` through an open client (its ``base_url`` the server's)."""
+    given = 0
+    idle_since = time.monotonic()
+    while max_labels is None or given < max_labels:
+        response = client.get("/api/pairs/next", params={"annotator": annotator})
+        if response.status_code == 204:
+            if time.monotonic() - idle_since > idle_timeout:
+                break
+            time.sleep(poll)
+            continue
+        _check(response)
+        pair = response.json()
+        rewards = [np.asarray(_check(client.get(f"/api/segments/{pair[side]['segment_id']}")).json()["step_rewards"],
+                              dtype=np.float64) for side in ("left", "right")]
+        preference = teacher.label(rewards[0], rewards[1])
+        answer = client.post("/api/labels", json={"pair_id": pair["pair_id"], "annotator": annotator,
+                                                  "preference": preference})
+        if answer.status_code == 409:  # labelled meanwhile from another window of this annotator
+            continue
+        _check(answer)
+        given += 1
         idle_since = time.monotonic()
-        while max_labels is None or given < max_labels:
-            response = client.get("/api/pairs/next", params={"annotator": annotator})
-            if response.status_code == 204:
-                if time.monotonic() - idle_since > idle_timeout:
-                    break
-                time.sleep(poll)
-                continue
-            _check(response)
-            pair = response.json()
-            rewards = [np.asarray(_check(client.get(f"/api/segments/{pair[side]['segment_id']}")).json()["step_rewards"],
-                                  dtype=np.float64) for side in ("left", "right")]
-            preference = teacher.label(rewards[0], rewards[1])
-            answer = client.post("/api/labels", json={"pair_id": pair["pair_id"], "annotator": annotator,
-                                                      "preference": preference})
-            if answer.status_code == 409:  # labelled meanwhile from another window of this annotator
-                continue
-            _check(answer)
-            given += 1
-            idle_since = time.monotonic()
-            if on_label is not None:
-                on_label(given, preference)
+        if on_label is not None:
+            on_label(given, preference)
     return given
 
 

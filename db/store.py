@@ -440,6 +440,26 @@ class Store:
             for row in rows
         ]
 
+    def task_returns(self, segment_ids: Iterable[int]) -> dict[int, float]:
+        """Each listed segment's ``task_return`` (the scripted teacher's measure), by id; unknown ids left out."""
+        ids = sorted(set(segment_ids))
+        if not ids:
+            return {}
+        query = select(SegmentRow.id, SegmentRow.task_return).where(SegmentRow.id.in_(bindparam("ids", expanding=True)))
+        with self.engine.connect() as connection:
+            return dict(connection.execute(query, {"ids": ids}).all())
+
+    def several_answer_labels(self) -> list[tuple[int, str, str]]:
+        """(pair_id, annotator, preference) of every standing strict or equal answer on a pair that
+        has two or more of them (skips left out): what inter-annotator agreement is computed over."""
+        answered = LABELS.c.preference != "skip"
+        shared = (select(LABELS.c.pair_id).where(_STANDING, answered)
+                  .group_by(LABELS.c.pair_id).having(func.count() >= 2))
+        query = (select(LABELS.c.pair_id, LABELS.c.annotator, LABELS.c.preference)
+                 .where(_STANDING, answered, LABELS.c.pair_id.in_(shared)).order_by(LABELS.c.id))
+        with self.engine.connect() as connection:
+            return [tuple(row) for row in connection.execute(query).all()]
+
     def label_count(self, annotator: str) -> int:
         """How many labels ``annotator`` has given and not undone."""
         with self._sessions() as session:

@@ -123,6 +123,11 @@ class StatsOut(BaseModel):
     dpo_updates: int
     success_rate: float
     status_updated_at: str | None = Field(description="when the trainer last wrote status.json (ISO 8601)")
+    pairs_answered_twice: int = Field(
+        description="pairs with two or more answers other than skip (what agreement_alpha is computed over)")
+    agreement_alpha: float | None = Field(
+        description="inter-annotator agreement, Krippendorff's nominal α over those pairs (1: perfect, 0: chance); "
+                    "null when no pair has two answers or all answers are the same")
 
 
 class LabelRecordOut(BaseModel):
@@ -146,6 +151,23 @@ class LegendMarkerOut(BaseModel):
     description: str = Field(description="what the marker shows, for the page's legend")
     css_color: str = Field(description="its colour as CSS, e.g. '#ff0000'")
     rgba: list[float] = Field(description="its colour as the clip renderer draws it: red, green, blue, alpha, 0 to 1")
+
+
+class AnnotatorQualityOut(BaseModel):
+    """One row of GET /api/annotators (app/quality.py says how each figure is computed)."""
+
+    annotator: str
+    labels: int = Field(description="answers given and not undone, skips included")
+    strict_labels: int = Field(description="of them left or right")
+    teacher_agreement: float | None = Field(
+        description="share of the strict answers that are the scripted teacher's answer on the same pair (from the "
+                    "two segments' task_return); null without strict answers")
+    peer_agreement: float | None = Field(
+        description="share of (this annotator's answer, another's answer on the same pair) couples that agree, "
+                    "skips left out; null when no pair was answered by someone else too")
+    median_seconds_per_label: float | None = Field(
+        description="median of answered_at − shown_at; null when no answer came through a lease")
+    last_label_at: dt.datetime
 
 
 class AnnotatorStatsOut(BaseModel):

@@ -1,13 +1,31 @@
-"""GET /api/annotators/stats?annotator=NAME: how many labels one annotator has given."""
+"""GET /api/annotators (admin token): every annotator's labels and their quality;
+GET /api/annotators/stats?annotator=NAME: how many labels one annotator has given."""
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, status
 
-from app.api.deps import StoreDep
-from app.api.schemas import AnnotatorName, AnnotatorStatsOut, ErrorOut
+from app.api.deps import AdminDep, StoreDep
+from app.api.schemas import AnnotatorName, AnnotatorQualityOut, AnnotatorStatsOut, ErrorOut
+from app.quality import annotator_quality
 
 router = APIRouter(prefix="/api/annotators", tags=["stats"])
+
+
+@router.get(
+    "",
+    summary="Every annotator's labels, agreement and pace (admin token)",
+    dependencies=[AdminDep],
+    responses={status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "missing or wrong admin token"}},
+)
+def annotators(store: StoreDep) -> list[AnnotatorQualityOut]:
+    """One row per annotator with a standing label, most labels first: their count, agreement with
+    the scripted teacher (on their strict answers, from the segments' task_return) and with the
+    other annotators, median seconds per label and when they last answered. Needs
+    `Authorization: Bearer <admin token>`."""
+    labels = store.label_records()
+    returns = store.task_returns(segment for label in labels for segment in (label.segment_1_id, label.segment_2_id))
+    return [AnnotatorQualityOut(**vars(row)) for row in annotator_quality(labels, returns)]
 
 
 @router.get(
