@@ -182,6 +182,7 @@ def serve(
     port: int = 8000,
     viser_port: int = 8080,
     undo_seconds: float = 600.0,
+    overlap: float = 0.0,
 ) -> None:
     """Start the trainer, the labelling web app and print the page's address.
 
@@ -195,6 +196,8 @@ def serve(
         port: port of the labelling page and the REST API.
         viser_port: port of the 3-D research view (viser): live rollouts, pairs in 3-D.
         undo_seconds: how long after answering an annotator may undo the answer (0: never).
+        overlap: share of pairs (0 to 1) handed to a second annotator once one answered, before any
+            fresh pair: their answers show agreement (GET /api/annotators) and join into one soft label.
     """
     from trainer.run_lock import hold_run_dir
     from trainer.train import prepare_run_dir
@@ -203,10 +206,11 @@ def serve(
     run_dir, _ = prepare_run_dir(config)  # a bad folder fails here, before anything starts
     config.run_dir = str(run_dir)
     with hold_run_dir(run_dir, "dipper serve"):  # one owner per run folder; its trainer child runs under it
-        _serve(config, run_dir, host, port, viser_port, undo_seconds)
+        _serve(config, run_dir, host, port, viser_port, undo_seconds, overlap)
 
 
-def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port: int, undo_seconds: float) -> None:
+def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port: int, undo_seconds: float,
+           overlap: float) -> None:
     import dataclasses
     import multiprocessing
 
@@ -218,7 +222,7 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
     _check_port_free(host, port, "--port")
     try:
         settings = Settings.from_env(run_dir=run_dir)
-        settings = dataclasses.replace(settings, undo_seconds=undo_seconds,
+        settings = dataclasses.replace(settings, undo_seconds=undo_seconds, overlap=overlap,
                                        allowed_hosts=settings.allowed_hosts + _host_names(host))
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None

@@ -67,7 +67,7 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
             f"run folder {settings.run_dir} does not exist; train into it first (`dipper train --run-dir "
             f"{settings.run_dir}`) or set DIPPER_RUN_DIR to an existing run folder"
         )
-    store = Store(settings.database_url)
+    store = Store(settings.database_url, overlap=settings.overlap)
     worker = ClipWorker(store, settings.clip_dir, ahead=settings.clips_ahead) if settings.render_clips else None
 
     @asynccontextmanager

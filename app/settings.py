@@ -7,6 +7,7 @@
 | ``DIPPER_ADMIN_TOKEN`` | generated at start | bearer token of ``GET /api/labels/export`` |
 | ``DIPPER_LEASE_SECONDS`` | 60 | how long a pair handed to an annotator is kept from the others |
 | ``DIPPER_UNDO_SECONDS`` | 600 | how long after answering an annotator may undo the answer (``DELETE /api/labels/{id}``); 0: never |
+| ``DIPPER_OVERLAP`` | 0 | share of pairs handed to a second annotator once one answered (agreement, soft labels); 0 to 1 |
 | ``DIPPER_MAX_BODY_BYTES`` | 16384 | largest request body accepted (413 above it) |
 | ``DIPPER_CLIP_DIR`` | ``run_dir/clips`` | folder of rendered clips, ``<segment_id>.mp4`` |
 | ``DIPPER_RENDER_CLIPS`` | ``1`` | run the clip worker (``app.clip_worker``); ``0`` serves only clips already rendered |
@@ -49,6 +50,7 @@ class Settings:
     lease_seconds: float = DEFAULT_LEASE_SECONDS
     undo_seconds: float = DEFAULT_UNDO_SECONDS  # an answer may be undone by its annotator this long after it
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
+    overlap: float = 0.0  # share of pairs handed to a second annotator once one answered (db.pair_queue)
     clip_dir: Path | None = None  # None: run_dir / "clips"
     render_clips: bool = True  # run the clip worker in the app's lifespan (tests turn it off)
     clips_ahead: int = DEFAULT_CLIPS_AHEAD
@@ -66,6 +68,9 @@ class Settings:
         if not 0 <= self.undo_seconds < float("inf"):
             raise SettingsError(f"the undo window (--undo-seconds, DIPPER_UNDO_SECONDS) must be 0 (no undo) or a "
                                 f"number of seconds; got {self.undo_seconds}")
+        if not 0 <= self.overlap <= 1:
+            raise SettingsError(f"the overlap (--overlap, DIPPER_OVERLAP) is the share of pairs answered twice, from 0 "
+                                f"(none) to 1 (every pair); got {self.overlap}")
         if self.max_body_bytes <= 0:
             raise SettingsError(f"DIPPER_MAX_BODY_BYTES must be a positive number of bytes; got {self.max_body_bytes}")
         if self.clips_ahead < 0:
@@ -89,6 +94,7 @@ class Settings:
             "lease_seconds": _number(env, "DIPPER_LEASE_SECONDS", float, DEFAULT_LEASE_SECONDS),
             "undo_seconds": _number(env, "DIPPER_UNDO_SECONDS", float, DEFAULT_UNDO_SECONDS),
             "max_body_bytes": _number(env, "DIPPER_MAX_BODY_BYTES", int, DEFAULT_MAX_BODY_BYTES),
+            "overlap": _number(env, "DIPPER_OVERLAP", float, 0.0),
         }
         if env.get("DIPPER_DATABASE_URL"):
             overrides["database_url"] = env["DIPPER_DATABASE_URL"]

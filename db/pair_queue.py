@@ -13,6 +13,7 @@ same pairs to different annotators (labels would still be stored once per pair a
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import datetime as dt
 from collections.abc import Callable, Iterable
@@ -22,6 +23,7 @@ LEASE_RENEWALS = 3
 """A lease renews (a reload, another ``/next``) to at most this many lease lengths after the pair was
 first shown without an answer; the annotator is then not given that pair again for one lease
 length, so one client polling under many names cannot keep pairs from the others."""
+OVERLAP_HASH = 2654435761  # Knuth's multiplicative hash: consecutive pair ids spread evenly over [0, 2^32)
 SHOWN_SECONDS = 900.0
 """How long a showing's time is kept for the label that answers it (a later answer is stored
 without its shown time), so the pairs shown and never answered do not pile up in memory."""
@@ -39,10 +41,24 @@ class Lease:
     leased_until: dt.datetime
 
 
-class PairQueue:
-    """The hand-out order and the leases of one store (not thread-safe: ``Store`` holds a lock)."""
+def overlapped(pair_id: int, overlap: float) -> bool:
+    """Whether ``pair_id`` is one of the share ``overlap`` of pairs that go to two annotators: a
+    fixed choice by id (every process and restart agrees), about ``overlap`` of any run of ids."""
+    return (pair_id * OVERLAP_HASH) % 2**32 < overlap * 2**32
 
-    def __init__(self) -> None:
+
+class PairQueue:
+    """The hand-out order and the leases of one store (not thread-safe: ``Store`` holds a lock).
+
+    With ``overlap`` F > 0, the pairs ``overlapped`` picks (a share F) are wanted twice: once such a
+    pair has one answer, it goes to the next other annotator who asks before any unlabelled pair,
+    so those pairs get a second answer while the labels are fresh (agreement, the soft label)."""
+
+    def __init__(self, overlap: float = 0.0) -> None:
+        if not 0 <= overlap <= 1:
+            raise ValueError(f"overlap must be a share in [0, 1]; got {overlap}")
+        self.overlap = overlap
+        self._second: list[int] = []  # positions of overlapped pairs with exactly one labeller, in order
         self.pairs: list[tuple[int, int, int]] = []  # (pair id, left segment, right segment), oldest first
         self.last_pair_id = 0  # the largest pair id read from the store
         self.last_label_id = 0  # the largest label id read from the store
@@ -70,6 +86,7 @@ class PairQueue:
             self._position[row[0]] = position
             self._skip_to.append(position + 1 if self._labellers.get(row[0]) else position)
             self.last_pair_id = row[0]
+            self._wanted_twice(row[0])
 
     def add_labels(self, rows: Iterable[tuple[int, str]]) -> None:
         """(pair id, annotator) of new labels; each ends that annotator's lease on the pair."""
@@ -83,12 +100,14 @@ class PairQueue:
                 del self._leases[pair_id]
             if self._held.get(annotator) is not None and self._held[annotator].pair_id == pair_id:
                 del self._held[annotator]
+            self._wanted_twice(pair_id)
 
     def retract_label(self, pair_id: int, annotator: str) -> None:
         """``annotator`` undid their answer on ``pair_id``: they may answer it again, it is the next
         pair they are shown, and the lease on the pair they were shown meanwhile ends."""
         labellers = self._labellers.get(pair_id, set())
         labellers.discard(annotator)
+        self._wanted_twice(pair_id)
         position = self._position.get(pair_id)
         if position is not None:
             if not labellers:  # unlabelled again: the skip chains may jump over it, so rebuild them (undo is rare)
@@ -98,6 +117,18 @@ class PairQueue:
         if held is not None and self._leases.get(held.pair_id) is held:
             del self._leases[held.pair_id]
         self._again[annotator] = pair_id
+
+    def _wanted_twice(self, pair_id: int) -> None:
+        """Keep ``_second`` to the overlapped pairs read so far that have exactly one labeller."""
+        position = self._position.get(pair_id)
+        if position is None or not self.overlap or not overlapped(pair_id, self.overlap):
+            return
+        index = bisect.bisect_left(self._second, position)
+        listed = index < len(self._second) and self._second[index] == position
+        if len(self._labellers.get(pair_id, ())) == 1 and not listed:
+            self._second.insert(index, position)
+        elif listed and len(self._labellers.get(pair_id, ())) != 1:
+            del self._second[index]
 
     def shown_at(self, pair_id: int, annotator: str) -> dt.datetime | None:
         """When ``pair_id`` was first shown to ``annotator`` (None if never, or since labelled)."""
@@ -110,8 +141,9 @@ class PairQueue:
     # -- handing pairs out --------------------------------------------------------------------
     def next_pair(self, annotator: str, now: dt.datetime, lease_seconds: float) -> Lease | None:
         """The order of ``Store.next_pair``: the pair they hold, the pair whose answer they just
-        undid (even when leased to another: it is theirs to correct), the oldest unlabelled pair, the
-        oldest pair only others labelled; never one leased to someone else, never one they labelled."""
+        undid (even when leased to another: it is theirs to correct), the oldest overlapped pair
+        another annotator answered alone, the oldest unlabelled pair, the oldest pair only others
+        labelled; never one leased to someone else, never one they labelled."""
         self._sweep(now, lease_seconds)
         lease = dt.timedelta(seconds=lease_seconds)
         held, avoid = self._held.get(annotator), None
@@ -125,7 +157,9 @@ class PairQueue:
         if again is not None and again in self._position and annotator not in self._labellers.get(again, ()):
             position = self._position[again]
         else:
-            position = self._first_free_unlabelled(annotator, now, avoid)
+            position = self._first_second_answer(annotator, now, avoid)
+            if position is None:
+                position = self._first_free_unlabelled(annotator, now, avoid)
         if position is None:  # unlabelled pairs left are leased to others, so: pairs they did not label
             mine = self._skip(self._labelled_from.get(annotator, 0), lambda labellers: annotator in labellers)
             if mine:  # a name that labelled nothing keeps no state here
@@ -191,6 +225,14 @@ class PairQueue:
             position = self._find_unlabelled(position + 1)
         return None
 
+    def _first_second_answer(self, annotator: str, now: dt.datetime, avoid: int | None = None) -> int | None:
+        """The oldest overlapped pair with one answer, not this annotator's, not leased to another."""
+        for position in self._second:
+            if (position != avoid and annotator not in self._labellers_at(position)
+                    and not self._leased_to_another(position, annotator, now)):
+                return position
+        return None
+
     def _first_free(self, position: int, annotator: str, now: dt.datetime,
                     wanted: Callable[[set[str]], bool], avoid: int | None = None) -> int | None:
         """The first position from ``position`` on whose pair is ``wanted`` and not leased to another
@@ -203,4 +245,4 @@ class PairQueue:
         return None
 
 
-__all__ = ["Lease", "PairQueue"]
+__all__ = ["Lease", "PairQueue", "overlapped"]

@@ -197,13 +197,14 @@ def _create_tables(engine: Engine, tries: int = 5) -> None:
 class Store:
     """The preference store of one run."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, overlap: float = 0.0) -> None:
+        """``overlap``: the share of pairs handed to a second annotator once one answered (``PairQueue``)."""
         self.url = url
         self.engine = _make_engine(url)
         _upgrade_labels_table(self.engine)
         _create_tables(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
-        self._queue = PairQueue()  # this process's leases and hand-out order
+        self._queue = PairQueue(overlap)  # this process's leases and hand-out order
         self._queue_lock = threading.Lock()  # request threads and the writer thread share the queue
         self._read_at = -float("inf")  # time.monotonic() of the queue's last read of the store
         self._writer = LabelWriter(self.engine, on_commit=self._labels_committed)
@@ -369,8 +370,10 @@ class Store:
            pair; the lease is renewed, ``shown_at`` stays the first showing), renewed to at most
            ``db.pair_queue.LEASE_RENEWALS`` lease lengths after that showing: a pair kept that long unanswered
            goes to others, and not back to its keeper for one lease length;
-        2. the oldest pair nobody has labelled yet;
-        3. the oldest pair other annotators labelled but this one did not.
+        2. with ``overlap``, the oldest overlapped pair (``db.pair_queue.overlapped``) that one
+           other annotator answered;
+        3. the oldest pair nobody has labelled yet;
+        4. the oldest pair other annotators labelled but this one did not.
 
         Never a pair this annotator labelled, and never a pair leased to someone else until that
         lease expires (even when nothing else is left: the caller then gets None and asks again

@@ -7,17 +7,18 @@ import random
 
 import pytest
 
-from db.pair_queue import LEASE_RENEWALS, SHOWN_SECONDS, PairQueue
+from db.pair_queue import LEASE_RENEWALS, SHOWN_SECONDS, PairQueue, overlapped
 
 T0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 LEASE = 10.0
 
 
-def reference_next(pairs, labellers, leases, held, annotator, now, again):
+def reference_next(pairs, labellers, leases, held, annotator, now, again, overlap=0.0):
     """The rule of ``Store.next_pair``, by scanning everything: the lease they hold, the pair whose
-    answer they undid (even if leased to another), the oldest pair nobody labelled, the oldest pair
-    they did not label; never one leased to another, never theirs, and for one lease length not
-    the one whose lease they kept to its cap (LEASE_RENEWALS lease lengths) unanswered."""
+    answer they undid (even if leased to another), the oldest overlapped pair with one answer (not
+    theirs), the oldest pair nobody labelled, the oldest pair they did not label; never one leased
+    to another, never theirs, and for one lease length not the one whose lease they kept to its cap
+    (LEASE_RENEWALS lease lengths) unanswered."""
     avoid, lease_length = None, dt.timedelta(seconds=LEASE)
     if annotator in held:
         if held[annotator].leased_until > now:
@@ -33,17 +34,21 @@ def reference_next(pairs, labellers, leases, held, annotator, now, again):
         lease = leases.get(p)
         return lease is None or lease.annotator == annotator or lease.leased_until <= now
 
-    for wanted in (lambda p: not labellers.get(p), lambda p: annotator not in labellers.get(p, ())):
+    def second(p):
+        return overlapped(p, overlap) and len(labellers.get(p, ())) == 1 and annotator not in labellers[p]
+
+    for wanted in (second, lambda p: not labellers.get(p), lambda p: annotator not in labellers.get(p, ())):
         for p, _, _ in pairs:
             if p != avoid and wanted(p) and free(p):
                 return p
     return None
 
 
+@pytest.mark.parametrize("overlap", [0.0, 0.3])
 @pytest.mark.parametrize("seed", range(5))
-def test_the_queue_hands_out_pairs_as_the_rule_says(seed):
+def test_the_queue_hands_out_pairs_as_the_rule_says(seed, overlap):
     rng = random.Random(seed)
-    queue, pairs, labellers, again = PairQueue(), [], {}, {}
+    queue, pairs, labellers, again = PairQueue(overlap), [], {}, {}
     names = [f"a{i}" for i in range(6)]
     now = T0
     for step in range(3000):
@@ -55,7 +60,7 @@ def test_the_queue_hands_out_pairs_as_the_rule_says(seed):
             queue.add_pairs(new)
         elif roll < 0.5:
             annotator = rng.choice(names)
-            expected = reference_next(pairs, labellers, queue._leases, queue._held, annotator, now, again)
+            expected = reference_next(pairs, labellers, queue._leases, queue._held, annotator, now, again, overlap)
             lease = queue.next_pair(annotator, now, lease_seconds=LEASE)
             assert (lease.pair_id if lease else None) == expected, f"step {step}"
         elif roll < 0.55:  # someone undoes one of their answers
@@ -79,6 +84,41 @@ def test_the_queue_hands_out_pairs_as_the_rule_says(seed):
                 pairs.append((future, 0, 0))
                 queue.add_labels([(future, annotator)])
                 queue.add_pairs([(future, 0, 0)])
+
+
+@pytest.mark.parametrize("share", [0.1, 0.25, 0.5])
+def test_overlapped_picks_that_share_of_any_run_of_pair_ids(share):
+    for start in (1, 5_000):
+        picked = sum(overlapped(pair_id, share) for pair_id in range(start, start + 1_000))
+        assert abs(picked - 1_000 * share) <= 20
+    assert not any(overlapped(pair_id, 0.0) for pair_id in range(1, 1_000))
+    assert all(overlapped(pair_id, 1.0) for pair_id in range(1, 1_000))
+
+
+def test_with_overlap_two_annotators_answer_that_share_of_the_pairs_twice():
+    """Alice and bob label as fast as they can, in turn, 400 pairs: about the overlap's share get
+    both answers (each as soon as the other asks next, before fresh pairs), the rest one, until
+    no fresh pair is left (then each is given the other's pairs, the last rule)."""
+    queue = PairQueue(overlap=0.2)
+    queue.add_pairs([(i, 2 * i, 2 * i + 1) for i in range(1, 401)])
+    answers: dict[int, list[str]] = {}
+    for turn in range(1_000):
+        name = ("alice", "bob")[turn % 2]
+        lease = queue.next_pair(name, T0, lease_seconds=LEASE)
+        if lease.pair_id in answers and not overlapped(lease.pair_id, 0.2):
+            assert len(answers) == 400  # the last rule comes only once every pair has an answer
+            break
+        answers.setdefault(lease.pair_id, []).append(name)
+        if answers[lease.pair_id] == [name, name]:
+            raise AssertionError(f"{name} got pair {lease.pair_id} twice")
+        queue.add_labels([(lease.pair_id, name)])
+    twice = {p for p, names in answers.items() if len(names) == 2}
+    assert twice == {p for p in range(1, 401) if overlapped(p, 0.2)}  # every overlapped pair, no other
+    assert 60 <= len(twice) <= 100
+    assert len(answers) == 400 and sum(map(len, answers.values())) == 400 + len(twice)
+    assert PairQueue(overlap=0.0).overlap == 0.0
+    with pytest.raises(ValueError, match="share in"):
+        PairQueue(overlap=1.5)
 
 
 def test_an_undone_pair_comes_back_first_and_again_after_its_lease_lapses():

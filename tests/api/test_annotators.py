@@ -116,3 +116,24 @@ def test_krippendorff_alpha_is_one_for_perfect_agreement_and_skips_missing_value
     assert krippendorff_alpha(answers) == pytest.approx(1.0)
     assert krippendorff_alpha([(1, "a", "left"), (2, "a", "right")]) is None  # one coder
     assert krippendorff_alpha([]) is None
+
+
+def test_with_overlap_the_next_annotator_gets_the_pair_another_answered_first(settings, clock, pairs, admin):
+    import dataclasses
+
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    app = create_app(dataclasses.replace(settings, overlap=1.0), clock=clock)  # every pair wanted twice
+    with TestClient(app, base_url="http://127.0.0.1") as client:
+        first = client.get("/api/pairs/next", params={"annotator": "alice"}).json()["pair_id"]
+        assert client.post("/api/labels", json={"pair_id": first, "annotator": "alice",
+                                                "preference": "left"}).status_code == 201
+        assert client.get("/api/pairs/next", params={"annotator": "bob"}).json()["pair_id"] == first
+        assert client.get("/api/pairs/next", params={"annotator": "alice"}).json()["pair_id"] == pairs[1]
+        assert client.post("/api/labels", json={"pair_id": first, "annotator": "bob",
+                                                "preference": "left"}).status_code == 201
+        assert rows(client, admin)["bob"]["peer_agreement"] == 1.0
+        assert client.get("/api/stats").json()["pairs_answered_twice"] == 1
+    assert app.state.internal_errors == 0
