@@ -1,5 +1,6 @@
 """How good the labels are: per annotator, agreement with the scripted teacher and with the other
-annotators, their pace; and over the store, the inter-annotator agreement (Krippendorff's α).
+annotators, their pace; over the store, the inter-annotator agreement (Krippendorff's α); and
+how fast labels come against pairs (``timeline``, the admin page's plot and ETA).
 
 * ``teacher_agreement``: the share of an annotator's strict answers (left or right) that are the
   answer the default scripted teacher (``trainer.teacher``: rational, far-sighted, "equal" under
@@ -92,6 +93,42 @@ def krippendorff_alpha(answers: Iterable[tuple[int, str, str]]) -> float | None:
         return None
     return float(krippendorff.alpha(reliability_data=data, level_of_measurement="nominal",
                                     value_domain=sorted(VALUES.values())))
+
+
+MAX_BUCKETS = 500  # a longer run widens the buckets rather than send thousands of them
+
+
+def timeline(pair_times: Sequence[dt.datetime], label_times: Sequence[dt.datetime], now: dt.datetime,
+             bucket_seconds: float = 60.0, rate_seconds: float = 600.0, label_budget: int = 0) -> dict:
+    """Pairs stored and labels answered per time bucket, from the first of them to ``now``; the
+    rates over the last ``rate_seconds`` (per minute); and, with a ``label_budget``, the labels
+    left and the minutes they take at the current label rate (None while no label comes)."""
+    first = min([*pair_times[:1], *label_times[:1]], default=now)
+    span = max((now - first).total_seconds(), 0.0)
+    bucket_seconds = max(bucket_seconds, span / MAX_BUCKETS)
+    count = int(span // bucket_seconds) + 1
+    pairs, labels = [0] * count, [0] * count
+    for times, counts in ((pair_times, pairs), (label_times, labels)):
+        for moment in times:
+            counts[min(max(int((moment - first).total_seconds() // bucket_seconds), 0), count - 1)] += 1
+    recent = now - dt.timedelta(seconds=rate_seconds)
+    label_rate = sum(moment > recent for moment in label_times) * 60.0 / rate_seconds
+    pair_rate = sum(moment > recent for moment in pair_times) * 60.0 / rate_seconds
+    left = max(label_budget - len(label_times), 0) if label_budget > 0 else None
+    eta = None if left is None else 0.0 if left == 0 else left / label_rate if label_rate > 0 else None
+    return {
+        "bucket_seconds": bucket_seconds,
+        "buckets": [{"start": first + dt.timedelta(seconds=i * bucket_seconds), "pairs": p, "labels": n}
+                    for i, (p, n) in enumerate(zip(pairs, labels))],
+        "pairs": len(pair_times),
+        "labels": len(label_times),
+        "pairs_per_minute": pair_rate,
+        "labels_per_minute": label_rate,
+        "rate_minutes": rate_seconds / 60.0,
+        "label_budget": label_budget or None,
+        "labels_left": left,
+        "eta_minutes": eta,
+    }
 
 
 def _share(matches: list[bool]) -> float | None:

@@ -463,6 +463,14 @@ class Store:
         with self.engine.connect() as connection:
             return [tuple(row) for row in connection.execute(query).all()]
 
+    def event_times(self) -> tuple[list[dt.datetime], list[dt.datetime]]:
+        """When each pair was stored and each standing label answered (UTC, oldest first)."""
+        with self.engine.connect() as connection:
+            pairs = connection.execute(select(PAIRS.c.created_at).order_by(PAIRS.c.id)).scalars().all()
+            labels = connection.execute(select(LABELS.c.answered_at).where(_STANDING)
+                                        .order_by(LABELS.c.answered_at)).scalars().all()
+        return [as_utc(t) for t in pairs if t is not None], [as_utc(t) for t in labels]
+
     def label_count(self, annotator: str) -> int:
         """How many labels ``annotator`` has given and not undone."""
         with self._sessions() as session:

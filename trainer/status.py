@@ -27,6 +27,7 @@ STATUS_FIELDS: dict[str, tuple[type, str]] = {
     "dpo_updates": (int, "DPO updates of the higher-level policy"),
     "success_rate": (float, "success rate of recent training episodes, 0 to 1"),
     "last_label_id": (int, "id of the newest label the trainer has read from the store"),
+    "label_budget": (int, "labels the run is planned for (--label-budget)"),
 }
 
 

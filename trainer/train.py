@@ -908,6 +908,7 @@ class Trainer:
         """The figures the web app shows (``GET /api/stats``), after every episode."""
         write_status(run_dir, env_steps=self.env_steps, episodes=self.episodes, sac_updates=self.sac_updates,
                      dpo_updates=self.dpo_updates, last_label_id=self.last_label_id,
+                     label_budget=self.config.label_budget,
                      success_rate=float(np.mean(self.recent["success"])) if self.recent["success"] else 0.0)
 
     def metrics_row(self, started: float, steps_at_start: int) -> dict[str, float]:

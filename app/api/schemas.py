@@ -123,6 +123,7 @@ class StatsOut(BaseModel):
     dpo_updates: int
     success_rate: float
     status_updated_at: str | None = Field(description="when the trainer last wrote status.json (ISO 8601)")
+    label_budget: int = Field(description="the trainer's --label-budget, from status.json (0 until it writes one)")
     pairs_answered_twice: int = Field(
         description="pairs with two or more answers other than skip (what agreement_alpha is computed over)")
     agreement_alpha: float | None = Field(
@@ -168,6 +169,27 @@ class AnnotatorQualityOut(BaseModel):
     median_seconds_per_label: float | None = Field(
         description="median of answered_at − shown_at; null when no answer came through a lease")
     last_label_at: dt.datetime
+
+
+class TimelineBucketOut(BaseModel):
+    start: dt.datetime = Field(description="start of the bucket (UTC)")
+    pairs: int = Field(description="pairs stored in it")
+    labels: int = Field(description="labels answered in it (undone ones left out)")
+
+
+class TimelineOut(BaseModel):
+    """GET /api/annotators/timeline: labels against pairs over time, and the budget's ETA."""
+
+    bucket_seconds: float = Field(description="bucket width (widened so a long run has at most 500 buckets)")
+    buckets: list[TimelineBucketOut] = Field(description="from the first pair or label to now, oldest first")
+    pairs: int
+    labels: int
+    pairs_per_minute: float = Field(description="pairs stored per minute over the last rate_minutes")
+    labels_per_minute: float = Field(description="labels answered per minute over the last rate_minutes")
+    rate_minutes: float
+    label_budget: int | None = Field(description="the trainer's --label-budget (status.json); null before it writes one")
+    labels_left: int | None = Field(description="label_budget − labels, at least 0")
+    eta_minutes: float | None = Field(description="labels_left at labels_per_minute; null while no label comes")
 
 
 class AnnotatorStatsOut(BaseModel):

@@ -137,3 +137,43 @@ def test_with_overlap_the_next_annotator_gets_the_pair_another_answered_first(se
         assert rows(client, admin)["bob"]["peer_agreement"] == 1.0
         assert client.get("/api/stats").json()["pairs_answered_twice"] == 1
     assert app.state.internal_errors == 0
+
+
+def test_timeline_buckets_rates_and_the_budget_eta():
+    import datetime as dt
+
+    from app.quality import timeline
+
+    t0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
+    at = lambda seconds: t0 + dt.timedelta(seconds=seconds)  # noqa: E731
+    pairs, labels = [at(0), at(30), at(90)], [at(70), at(100)]
+    line = timeline(pairs, labels, at(150), bucket_seconds=60, label_budget=10)
+    assert [(b["start"], b["pairs"], b["labels"]) for b in line["buckets"]] == [
+        (at(0), 2, 0), (at(60), 1, 2), (at(120), 0, 0)]
+    assert (line["labels_per_minute"], line["pairs_per_minute"]) == (pytest.approx(0.2), pytest.approx(0.3))
+    assert (line["labels_left"], line["eta_minutes"]) == (8, pytest.approx(40.0))
+    assert timeline(pairs, labels, at(150), label_budget=2)["eta_minutes"] == 0.0
+    assert timeline(pairs, labels, at(150))["label_budget"] is None
+    assert timeline(pairs, labels, at(10_000), label_budget=10)["eta_minutes"] is None  # no label for 10 minutes
+    long = timeline(pairs, labels, at(86_400), bucket_seconds=60)
+    assert len(long["buckets"]) <= 501 and long["bucket_seconds"] == pytest.approx(86_400 / 500)
+    assert sum(b["pairs"] for b in long["buckets"]) == 3 and sum(b["labels"] for b in long["buckets"]) == 2
+    assert timeline([], [], at(0))["buckets"] == [{"start": at(0), "pairs": 0, "labels": 0}]
+
+
+def test_timeline_endpoint_reads_the_store_and_the_trainers_budget(client, pairs, store, clock, settings, admin):
+    from db.models import utcnow
+    from trainer.status import write_status
+
+    clock.now = utcnow()  # the pairs were stored at the real time
+    store.add_label(pairs[0], "alice", "left", answered_at=clock.now)
+    assert client.get("/api/annotators/timeline").status_code == 401
+    line = client.get("/api/annotators/timeline", headers=admin).json()
+    assert (line["pairs"], line["labels"], line["label_budget"], line["eta_minutes"]) == (5, 1, None, None)
+    write_status(settings.run_dir, label_budget=3)
+    line = client.get("/api/annotators/timeline", headers=admin, params={"bucket_seconds": 5}).json()
+    assert (line["label_budget"], line["labels_left"]) == (3, 2)
+    assert line["eta_minutes"] == pytest.approx(2 / 0.1)  # one label in the last 10 minutes
+    assert sum(b["pairs"] for b in line["buckets"]) == 5
+    bad = client.get("/api/annotators/timeline", headers=admin, params={"bucket_seconds": 0})
+    assert bad.status_code == 422 and "bucket_seconds" in bad.text

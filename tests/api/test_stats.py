@@ -8,7 +8,7 @@ from trainer.status import STATUS_FIELDS, STATUS_FILE, read_status, write_status
 
 ZERO_TRAINING = {"env_steps": 0, "episodes": 0, "sac_updates": 0, "dpo_updates": 0, "success_rate": 0.0,
                  "status_updated_at": None,
-                 "pairs_answered_twice": 0, "agreement_alpha": None}
+                 "label_budget": 0, "pairs_answered_twice": 0, "agreement_alpha": None}
 
 
 def test_empty_run(client):

@@ -1,13 +1,15 @@
 """GET /api/annotators (admin token): every annotator's labels and their quality;
+GET /api/annotators/timeline (admin token): labels against pairs over time, and the budget's ETA;
 GET /api/annotators/stats?annotator=NAME: how many labels one annotator has given."""
 
 from typing import Annotated
 
 from fastapi import APIRouter, Query, status
 
-from app.api.deps import AdminDep, StoreDep
-from app.api.schemas import AnnotatorName, AnnotatorQualityOut, AnnotatorStatsOut, ErrorOut
-from app.quality import annotator_quality
+from app.api.deps import AdminDep, NowDep, SettingsDep, StoreDep
+from app.api.schemas import AnnotatorName, AnnotatorQualityOut, AnnotatorStatsOut, ErrorOut, TimelineOut
+from app.quality import annotator_quality, timeline
+from trainer.status import read_status
 
 router = APIRouter(prefix="/api/annotators", tags=["stats"])
 
@@ -26,6 +28,26 @@ def annotators(store: StoreDep) -> list[AnnotatorQualityOut]:
     labels = store.label_records()
     returns = store.task_returns(segment for label in labels for segment in (label.segment_1_id, label.segment_2_id))
     return [AnnotatorQualityOut(**vars(row)) for row in annotator_quality(labels, returns)]
+
+
+@router.get(
+    "/timeline",
+    summary="Labels against pairs over time, and the label budget's ETA (admin token)",
+    dependencies=[AdminDep],
+    responses={status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "missing or wrong admin token"}},
+)
+def annotators_timeline(
+    store: StoreDep,
+    settings: SettingsDep,
+    now: NowDep,
+    bucket_seconds: Annotated[float, Query(ge=1, le=86_400, description="bucket width in seconds")] = 60,
+) -> TimelineOut:
+    """Pairs stored and labels answered per bucket since the first of them; both rates over the last
+    10 minutes; the trainer's label budget (from status.json), what is left of it and the minutes
+    that takes at the current label rate. Needs `Authorization: Bearer <admin token>`."""
+    pairs, labels = store.event_times()
+    budget = read_status(settings.run_dir)["label_budget"]
+    return TimelineOut(**timeline(pairs, labels, now, bucket_seconds=bucket_seconds, label_budget=budget))
 
 
 @router.get(

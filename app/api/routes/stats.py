@@ -26,6 +26,7 @@ def stats(store: StoreDep, settings: SettingsDep, now: NowDep) -> StatsOut:
         dpo_updates=figures["dpo_updates"],
         success_rate=figures["success_rate"],
         status_updated_at=figures["updated_at"],
+        label_budget=figures["label_budget"],
         pairs_answered_twice=len({pair for pair, _, _ in several}),
         agreement_alpha=krippendorff_alpha(several),
     )
