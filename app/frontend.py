@@ -1,4 +1,5 @@
-"""The annotator's labelling page: ``frontend/`` served at ``/`` (index.html) and ``/static/`` (the rest).
+"""The annotator's labelling page: ``frontend/`` served at ``/`` (index.html), the researcher's page
+at ``/admin`` (admin.html) and ``/static/`` (the rest).
 
 Plain HTML, JavaScript and CSS with no build step; the page talks to the API under ``/api``.
 """
@@ -18,13 +19,21 @@ def mount_frontend(app: FastAPI, folder: Path = FRONTEND_DIR) -> None:
     """``GET /`` answers ``folder/index.html``; ``/static/<file>`` serves the files beside it."""
     app.mount("/static", StaticFiles(directory=folder, check_dir=False), name="static")
 
-    @app.get("/", include_in_schema=False)
-    def index() -> FileResponse:
-        page = folder / "index.html"
-        if not page.is_file():
+    def page(name: str, what: str) -> FileResponse:
+        path = folder / name
+        if not path.is_file():
             raise HTTPException(
                 status.HTTP_404_NOT_FOUND,
-                f"the labelling page {page} is missing; run the app from a checkout of the project "
+                f"the {what} {path} is missing; run the app from a checkout of the project "
                 "(pip install -e .), which has the frontend/ folder",
             )
-        return FileResponse(page, media_type="text/html", headers={"Cache-Control": "no-cache"})
+        return FileResponse(path, media_type="text/html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return page("index.html", "labelling page")
+
+    @app.get("/admin", include_in_schema=False)
+    def admin() -> FileResponse:
+        """The researcher's page: annotators, agreement, labels against pairs (asks for the admin token)."""
+        return page("admin.html", "admin page")

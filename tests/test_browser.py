@@ -33,7 +33,8 @@ from db import Store
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]
 STATS_KEYS = {"segments", "pairs", "pairs_ready", "pairs_leased", "labels", "env_steps", "episodes", "sac_updates",
-              "dpo_updates", "success_rate", "status_updated_at"}
+              "dpo_updates", "success_rate", "status_updated_at", "label_budget", "pairs_answered_twice",
+              "agreement_alpha"}
 
 
 def write_clip(path: Path, seed: int, frames: int = 24, size: int = 64) -> None:
@@ -417,6 +418,42 @@ def test_the_page_says_whether_the_clips_start_alike_and_keeps_researcher_figure
         assert page.is_visible("#stat-dpo-updates")
         assert problems == []
     assert twin_pair != live_run.pair_id
+
+
+def test_the_admin_page_asks_for_the_token_then_shows_annotators_figures_and_the_plot(live_run):
+    store = Store.for_run(live_run.run_dir)
+    try:
+        store.add_label(live_run.pair_id, "alice", "left")
+        store.add_label(live_run.pair_id, "bob", "left")
+    finally:
+        store.close()
+    with chromium_page() as page:
+        problems: list[str] = []
+        page.on("pageerror", lambda error: problems.append(f"page error: {error}"))
+        page.goto(f"{live_run.url}/admin")
+        page.wait_for_selector("#token-form", state="visible")
+        assert page.text_content("#annotators tbody") == "–"  # nothing shown without the token
+        page.fill("#token-input", "not-the-token")
+        page.press("#token-input", "Enter")
+        page.wait_for_function("() => !document.getElementById('error').hidden")
+        assert "not the admin token" in page.text_content("#error")
+        assert page.is_visible("#token-form")
+        page.fill("#token-input", ADMIN_TOKEN)
+        page.press("#token-input", "Enter")
+        page.wait_for_selector("#annotators tbody tr[data-annotator='alice']")
+        names = page.eval_on_selector_all("#annotators tbody tr", "rows => rows.map(r => r.dataset.annotator)")
+        assert names == ["alice", "bob"]
+        alice = page.eval_on_selector_all("#annotators tbody tr[data-annotator='alice'] td", "cells => cells.map(c => c.textContent)")
+        assert alice[:3] == ["alice", "1", "1"] and alice[4] == "100 %"  # bob answered the same
+        assert page.text_content("#fig-labels") == "2"
+        assert page.text_content("#fig-alpha").startswith("– (1 pairs answered twice)")  # one value: α undefined
+        assert page.eval_on_selector_all("#plot polyline", "lines => lines.length") == 2
+        assert page.is_hidden("#token-form") and page.is_visible("#signed-in")
+        page.reload()  # the token is kept for this tab
+        page.wait_for_selector("#annotators tbody tr[data-annotator='bob']")
+        page.click("#forget-token")
+        assert page.is_visible("#token-form")
+        assert problems == []
 
 
 @pytest.mark.parametrize("viewport", [(375, 667), (390, 844)])
