@@ -39,13 +39,23 @@ class SegmentRow(Base):
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
+PAIR_RETIRED = text("retired_at IS NOT NULL")
+
+
 class PairRow(Base):
+    """A pair of segments to label. A retired pair (``retired_at`` set: the trainer made fresher
+    ones, ``--max-pairs-waiting``) is handed to nobody new; its row, and any label it got, stay."""
+
     __tablename__ = "pairs"
+    __table_args__ = (
+        Index("retired_pairs", "retired_at", sqlite_where=PAIR_RETIRED, postgresql_where=PAIR_RETIRED),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     segment_1_id: Mapped[int] = mapped_column(ForeignKey("segments.id"))  # shown on the left
     segment_2_id: Mapped[int] = mapped_column(ForeignKey("segments.id"))  # shown on the right
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    retired_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
 
 
 NOT_RETRACTED = text("retracted_at IS NULL")

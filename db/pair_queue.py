@@ -59,6 +59,7 @@ class PairQueue:
             raise ValueError(f"overlap must be a share in [0, 1]; got {overlap}")
         self.overlap = overlap
         self._second: list[int] = []  # positions of overlapped pairs with exactly one labeller, in order
+        self._retired: set[int] = set()  # pair ids the trainer retired: handed to nobody new
         self.pairs: list[tuple[int, int, int]] = []  # (pair id, left segment, right segment), oldest first
         self.last_pair_id = 0  # the largest pair id read from the store
         self.last_label_id = 0  # the largest label id read from the store
@@ -84,7 +85,7 @@ class PairQueue:
             position = len(self.pairs)
             self.pairs.append(tuple(row))
             self._position[row[0]] = position
-            self._skip_to.append(position + 1 if self._labellers.get(row[0]) else position)
+            self._skip_to.append(position + 1 if self._done(row[0]) else position)
             self.last_pair_id = row[0]
             self._wanted_twice(row[0])
 
@@ -111,12 +112,26 @@ class PairQueue:
         position = self._position.get(pair_id)
         if position is not None:
             if not labellers:  # unlabelled again: the skip chains may jump over it, so rebuild them (undo is rare)
-                self._skip_to = [i + 1 if self._labellers.get(pair[0]) else i for i, pair in enumerate(self.pairs)]
+                self._skip_to = [i + 1 if self._done(pair[0]) else i for i, pair in enumerate(self.pairs)]
             self._labelled_from[annotator] = min(self._labelled_from.get(annotator, 0), position)
         held = self._held.pop(annotator, None)
         if held is not None and self._leases.get(held.pair_id) is held:
             del self._leases[held.pair_id]
         self._again[annotator] = pair_id
+
+    def retire(self, pair_ids: Iterable[int]) -> None:
+        """The trainer retired these pairs (``Store.retire_waiting``): nobody new is shown them. A
+        lease on one stays (its holder may answer), and so does an undone answer's way back."""
+        for pair_id in pair_ids:
+            self._retired.add(pair_id)
+            position = self._position.get(pair_id)
+            if position is not None:  # else: marked when the pair is read
+                self._skip_to[position] = position + 1
+                self._wanted_twice(pair_id)
+
+    def _done(self, pair_id: int) -> bool:
+        """Off the unlabelled chain: labelled by someone, or retired."""
+        return bool(self._labellers.get(pair_id)) or pair_id in self._retired
 
     def _wanted_twice(self, pair_id: int) -> None:
         """Keep ``_second`` to the overlapped pairs read so far that have exactly one labeller."""
@@ -125,9 +140,10 @@ class PairQueue:
             return
         index = bisect.bisect_left(self._second, position)
         listed = index < len(self._second) and self._second[index] == position
-        if len(self._labellers.get(pair_id, ())) == 1 and not listed:
+        wanted = len(self._labellers.get(pair_id, ())) == 1 and pair_id not in self._retired
+        if wanted and not listed:
             self._second.insert(index, position)
-        elif listed and len(self._labellers.get(pair_id, ())) != 1:
+        elif listed and not wanted:
             del self._second[index]
 
     def shown_at(self, pair_id: int, annotator: str) -> dt.datetime | None:
@@ -143,7 +159,8 @@ class PairQueue:
         """The order of ``Store.next_pair``: the pair they hold, the pair whose answer they just
         undid (even when leased to another: it is theirs to correct), the oldest overlapped pair
         another annotator answered alone, the oldest unlabelled pair, the oldest pair only others
-        labelled; never one leased to someone else, never one they labelled."""
+        labelled; never one leased to someone else, never one they labelled, and (but for the first
+        two) never a retired one."""
         self._sweep(now, lease_seconds)
         lease = dt.timedelta(seconds=lease_seconds)
         held, avoid = self._held.get(annotator), None
@@ -161,10 +178,12 @@ class PairQueue:
             if position is None:
                 position = self._first_free_unlabelled(annotator, now, avoid)
         if position is None:  # unlabelled pairs left are leased to others, so: pairs they did not label
-            mine = self._skip(self._labelled_from.get(annotator, 0), lambda labellers: annotator in labellers)
+            mine = self._skip(self._labelled_from.get(annotator, 0),
+                              lambda pair_id: annotator in self._labellers.get(pair_id, ()) or pair_id in self._retired)
             if mine:  # a name that labelled nothing keeps no state here
                 self._labelled_from[annotator] = mine
-            position = self._first_free(mine, annotator, now, lambda labellers: annotator not in labellers, avoid)
+            position = self._first_free(mine, annotator, now, lambda pair_id: annotator not in
+                                        self._labellers.get(pair_id, ()) and pair_id not in self._retired, avoid)
         if position is None:
             return None
         until = now + lease
@@ -196,10 +215,10 @@ class PairQueue:
     def _labellers_at(self, position: int) -> set[str] | tuple[()]:
         return self._labellers.get(self.pairs[position][0], ())
 
-    def _skip(self, position: int, done: Callable[[set[str]], bool]) -> int:
-        """The first position from ``position`` on whose pair is not ``done``. A done prefix stays done
+    def _skip(self, position: int, done: Callable[[int], bool]) -> int:
+        """The first position from ``position`` on whose pair (id) is not ``done``. A done prefix stays done
         (an undo moves the annotator's start back, ``retract_label``), so later scans start after it."""
-        while position < len(self.pairs) and done(self._labellers_at(position)):
+        while position < len(self.pairs) and done(self.pairs[position][0]):
             position += 1
         return position
 
@@ -234,13 +253,13 @@ class PairQueue:
         return None
 
     def _first_free(self, position: int, annotator: str, now: dt.datetime,
-                    wanted: Callable[[set[str]], bool], avoid: int | None = None) -> int | None:
+                    wanted: Callable[[int], bool], avoid: int | None = None) -> int | None:
         """The first position from ``position`` on whose pair is ``wanted`` and not leased to another
         (nor at ``avoid``)."""
         for position in range(position, len(self.pairs)):
             if position == avoid or self._leased_to_another(position, annotator, now):
                 continue
-            if wanted(self._labellers_at(position)):
+            if wanted(self.pairs[position][0]):
                 return position
         return None
 

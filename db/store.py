@@ -39,7 +39,10 @@ READ_EVERY_SECONDS = 0.05  # how stale next_pair may be about pairs and labels o
 
 _PAIRS_AFTER = (select(PAIRS.c.id, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
                 .where(PAIRS.c.id > bindparam("after")).order_by(PAIRS.c.id))
+_RETIRED_SINCE = (select(PAIRS.c.id, PAIRS.c.retired_at)
+                  .where(PAIRS.c.retired_at.is_not(None), PAIRS.c.retired_at >= bindparam("since")))
 _STANDING = LABELS.c.retracted_at.is_(None)  # a label that was not undone
+_ACTIVE = PAIRS.c.retired_at.is_(None)  # a pair that was not retired
 _LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
                  .where(LABELS.c.id > bindparam("after"), _STANDING).order_by(LABELS.c.id))
 
@@ -180,6 +183,25 @@ def _upgrade_labels_table(engine: Engine) -> None:
         raw.close()
 
 
+def _upgrade_pairs_table(engine: Engine) -> None:
+    """Give a pairs table made before ``--max-pairs-waiting`` its ``retired_at`` column (and index).
+    Adding a nullable column keeps every row; two processes doing it at once: the second's
+    "duplicate column" is the first's success."""
+    with engine.connect() as connection:
+        tables = inspect(connection)
+        if not tables.has_table("pairs") or "retired_at" in {c["name"] for c in tables.get_columns("pairs")}:
+            return
+    column = "DATETIME" if engine.dialect.name == "sqlite" else "TIMESTAMP WITH TIME ZONE"
+    try:
+        with engine.begin() as connection:
+            connection.exec_driver_sql(f"ALTER TABLE pairs ADD COLUMN retired_at {column}")
+    except OperationalError as exc:
+        if "duplicate column" not in str(exc):
+            raise
+    for index in PAIRS.indexes:
+        index.create(engine, checkfirst=True)
+
+
 def _create_tables(engine: Engine, tries: int = 5) -> None:
     """``create_all``, safe when another process (``dipper serve``'s trainer child and server) makes
     the same new store at the same moment: SQLite may then refuse a CREATE with "already exists"
@@ -202,11 +224,13 @@ class Store:
         self.url = url
         self.engine = _make_engine(url)
         _upgrade_labels_table(self.engine)
+        _upgrade_pairs_table(self.engine)
         _create_tables(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._queue = PairQueue(overlap)  # this process's leases and hand-out order
         self._queue_lock = threading.Lock()  # request threads and the writer thread share the queue
         self._read_at = -float("inf")  # time.monotonic() of the queue's last read of the store
+        self._retired_since = dt.datetime.min.replace(tzinfo=dt.timezone.utc)  # newest retired_at read
         self._writer = LabelWriter(self.engine, on_commit=self._labels_committed)
 
     @classmethod
@@ -272,6 +296,20 @@ class Store:
             session.add_all(rows)
             session.flush()
             return [row.id for row in rows]
+
+    def retire_waiting(self, keep: int, now: dt.datetime | None = None) -> int:
+        """Retire the pairs waiting for a first answer (none yet, not retired) but the ``keep``
+        newest: nobody new is shown them (an annotator holding one may still answer it); nothing is
+        deleted. Returns how many were retired (``--max-pairs-waiting``: people label the current policy)."""
+        now = as_utc(now) if now is not None else utcnow()
+        unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)
+        with self.engine.begin() as connection:
+            old = connection.execute(select(PAIRS.c.id).where(_ACTIVE, unlabelled).order_by(PAIRS.c.id.desc())
+                                     .offset(keep)).scalars().all()
+            if not old:
+                return 0
+            return connection.execute(update(PAIRS).where(PAIRS.c.id.in_(old), _ACTIVE)
+                                      .values(retired_at=now)).rowcount
 
     def pair(self, pair_id: int) -> tuple[int, int] | None:
         with self._sessions() as session:
@@ -399,20 +437,26 @@ class Store:
         with self.engine.connect() as connection:  # one read transaction: labels never precede their pair
             pairs = connection.execute(_PAIRS_AFTER, {"after": queue.last_pair_id}).all()
             labels = connection.execute(_LABELS_AFTER, {"after": queue.last_label_id}).all()
+            retired = connection.execute(_RETIRED_SINCE, {"since": self._retired_since}).all()
         queue.add_pairs(pairs)
         queue.add_labels((pair_id, annotator) for _, pair_id, annotator in labels)
+        if retired:  # (read again from the newest retired_at on: a retirement of the same instant is not missed)
+            queue.retire(pair_id for pair_id, _ in retired)
+            self._retired_since = max(as_utc(moment) for _, moment in retired)
         if labels:
             queue.last_label_id = labels[-1].id
         self._read_at = time.monotonic()
 
     def queue_counts(self, now: dt.datetime | None = None) -> dict[str, int]:
-        """``pairs_ready``: pairs nobody has labelled yet; ``pairs_leased``: pairs on someone's screen now."""
+        """``pairs_ready``: pairs nobody has labelled yet (retired ones left out); ``pairs_leased``:
+        pairs on someone's screen now; ``pairs_retired``: pairs the trainer retired unlabelled."""
         now = as_utc(now) if now is not None else utcnow()
         unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)
         with self.engine.connect() as connection:
-            ready = connection.execute(select(func.count()).select_from(PAIRS).where(unlabelled)).scalar_one()
+            ready = connection.execute(select(func.count()).select_from(PAIRS).where(unlabelled, _ACTIVE)).scalar_one()
+            retired = connection.execute(select(func.count()).select_from(PAIRS).where(~_ACTIVE)).scalar_one()
         with self._queue_lock:
-            return {"pairs_ready": ready, "pairs_leased": self._queue.leased(now)}
+            return {"pairs_ready": ready, "pairs_leased": self._queue.leased(now), "pairs_retired": retired}
 
     def label_records(
         self, after: int = 0, limit: int | None = None, include_retracted: bool = False

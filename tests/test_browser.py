@@ -32,8 +32,8 @@ from db import Store
 
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
                  "--disable-sync", "--no-first-run"]
-STATS_KEYS = {"segments", "pairs", "pairs_ready", "pairs_leased", "labels", "env_steps", "episodes", "sac_updates",
-              "dpo_updates", "success_rate", "status_updated_at", "label_budget", "pairs_answered_twice",
+STATS_KEYS = {"segments", "pairs", "pairs_ready", "pairs_leased", "pairs_retired", "labels", "env_steps", "episodes",
+              "sac_updates", "dpo_updates", "success_rate", "status_updated_at", "label_budget", "pairs_answered_twice",
               "agreement_alpha"}
 
 

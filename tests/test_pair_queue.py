@@ -13,12 +13,12 @@ T0 = dt.datetime(2026, 1, 1, tzinfo=dt.timezone.utc)
 LEASE = 10.0
 
 
-def reference_next(pairs, labellers, leases, held, annotator, now, again, overlap=0.0):
+def reference_next(pairs, labellers, leases, held, annotator, now, again, overlap=0.0, retired=frozenset()):
     """The rule of ``Store.next_pair``, by scanning everything: the lease they hold, the pair whose
     answer they undid (even if leased to another), the oldest overlapped pair with one answer (not
     theirs), the oldest pair nobody labelled, the oldest pair they did not label; never one leased
     to another, never theirs, and for one lease length not the one whose lease they kept to its cap
-    (LEASE_RENEWALS lease lengths) unanswered."""
+    (LEASE_RENEWALS lease lengths) unanswered, and but for the first two rules never a retired one."""
     avoid, lease_length = None, dt.timedelta(seconds=LEASE)
     if annotator in held:
         if held[annotator].leased_until > now:
@@ -39,7 +39,7 @@ def reference_next(pairs, labellers, leases, held, annotator, now, again, overla
 
     for wanted in (second, lambda p: not labellers.get(p), lambda p: annotator not in labellers.get(p, ())):
         for p, _, _ in pairs:
-            if p != avoid and wanted(p) and free(p):
+            if p != avoid and p not in retired and wanted(p) and free(p):
                 return p
     return None
 
@@ -48,7 +48,7 @@ def reference_next(pairs, labellers, leases, held, annotator, now, again, overla
 @pytest.mark.parametrize("seed", range(5))
 def test_the_queue_hands_out_pairs_as_the_rule_says(seed, overlap):
     rng = random.Random(seed)
-    queue, pairs, labellers, again = PairQueue(overlap), [], {}, {}
+    queue, pairs, labellers, again, retired = PairQueue(overlap), [], {}, {}, set()
     names = [f"a{i}" for i in range(6)]
     now = T0
     for step in range(3000):
@@ -60,9 +60,15 @@ def test_the_queue_hands_out_pairs_as_the_rule_says(seed, overlap):
             queue.add_pairs(new)
         elif roll < 0.5:
             annotator = rng.choice(names)
-            expected = reference_next(pairs, labellers, queue._leases, queue._held, annotator, now, again, overlap)
+            expected = reference_next(pairs, labellers, queue._leases, queue._held, annotator, now, again, overlap,
+                                      retired)
             lease = queue.next_pair(annotator, now, lease_seconds=LEASE)
             assert (lease.pair_id if lease else None) == expected, f"step {step}"
+        elif roll < 0.52:  # the trainer retires the unlabelled pairs but the 3 newest (Store.retire_waiting)
+            waiting = [p for p, _, _ in pairs if not labellers.get(p) and p not in retired]
+            old = waiting[:-3]
+            retired.update(old)
+            queue.retire(old)
         elif roll < 0.55:  # someone undoes one of their answers
             annotator = rng.choice(names)
             theirs = [p for p, who in labellers.items() if annotator in who]

@@ -6,6 +6,7 @@ import sqlite3
 import subprocess
 import sys
 import threading
+import time
 from contextlib import closing
 from pathlib import Path
 
@@ -179,6 +180,36 @@ def test_next_pair_finds_pairs_another_process_stored(tmp_path, clock):
     trainer.close()
 
 
+def test_retired_pairs_go_to_nobody_new_and_stay_in_the_store(tmp_path, clock):
+    """The trainer keeps the 2 newest waiting pairs; the server stops handing the older ones out
+    (but its holder may still answer one), and every row stays."""
+    rng = np.random.default_rng(6)
+    server, trainer = Store.for_run(tmp_path), Store.for_run(tmp_path)
+    ids = trainer.add_segments([build_segment(rng) for _ in range(2)])
+    pair_ids = trainer.add_pairs([(ids[0], ids[1])] * 5)
+    trainer.add_label(pair_ids[0], "alice", "left")  # labelled: never retired
+    held = server.next_pair("bob", now=clock.now)
+    assert held.pair_id == pair_ids[1]
+    assert trainer.retire_waiting(keep=2) == 2  # pairs 2 and 3 of 5; 4 and 5 wait
+    assert trainer.retire_waiting(keep=2) == 0
+    assert server.queue_counts(clock.now)["pairs_ready"] == 2 and server.queue_counts()["pairs_retired"] == 2
+    clock.advance(0.1)
+    time.sleep(0.06)  # past READ_EVERY_SECONDS: the server reads the retirements
+    assert server.next_pair("carol", now=clock.now).pair_id == pair_ids[3]
+    assert server.next_pair("bob", now=clock.now).pair_id == pair_ids[1]  # bob's lease holds; he may answer it
+    server.add_label(pair_ids[1], "bob", "right")
+    assert server.next_pair("bob", now=clock.now).pair_id == pair_ids[4]
+    # the last rule (pairs others labelled) gives pair 1 of 5, never the retired pair bob answered
+    assert server.next_pair("dave", now=clock.now).pair_id == pair_ids[0]
+    assert server.next_pair("erin", now=clock.now) is None  # the rest is retired or leased
+    with closing(sqlite3.connect(tmp_path / "dipper.db")) as connection:
+        rows = connection.execute("SELECT id, retired_at IS NOT NULL FROM pairs ORDER BY id").fetchall()
+    assert rows == [(pair_ids[0], 0), (pair_ids[1], 1), (pair_ids[2], 1), (pair_ids[3], 0), (pair_ids[4], 0)]
+    assert [r.pair_id for r in trainer.label_records()] == [pair_ids[0], pair_ids[1]]
+    server.close()
+    trainer.close()
+
+
 OLD_SCHEMA = """
 CREATE TABLE segments (id INTEGER NOT NULL, env VARCHAR(32) NOT NULL, episode INTEGER NOT NULL,
     start_step INTEGER NOT NULL, num_steps INTEGER NOT NULL, task_return FLOAT NOT NULL, payload BLOB NOT NULL,
@@ -219,9 +250,11 @@ def test_a_store_made_before_undo_is_upgraded_in_place(tmp_path):
         tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
         indexes = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
         columns = [row[1] for row in connection.execute("PRAGMA table_info(labels)")]
+        pair_rows = connection.execute("SELECT * FROM pairs").fetchall()
     assert tables == {"segments", "pairs", "labels"}  # the old copy is gone
-    assert {"ix_labels_pair_id", "one_label_per_annotator", "retracted_labels"} <= indexes
+    assert {"ix_labels_pair_id", "one_label_per_annotator", "retracted_labels", "retired_pairs"} <= indexes
     assert columns[-1] == "retracted_at"
+    assert pair_rows == [(1, 1, 2, "2026-01-01 11:00:00", None)]  # the pair kept, with an empty retired_at
     undone = store.retract_label(4, "ann", now=records[0].answered_at)
     assert undone.retracted_at == records[0].answered_at
     again = store.add_label(1, "ann", "right")

@@ -48,6 +48,26 @@ def test_hier_trains_its_higher_level_by_sac(tmp_path):
     assert trainer.dpo_updates == 0
 
 
+def test_without_a_teacher_only_the_newest_pairs_wait(tmp_path):
+    """--max-pairs-waiting 4, 3 pairs a round: after 3 rounds the 4 newest unlabelled pairs wait, the
+    older unlabelled ones are retired (kept), and a labelled pair is never retired."""
+    import dataclasses
+
+    trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", max_pairs_waiting=4),
+                      Store.for_run(tmp_path))
+    trainer.train_episode()
+    trainer.store.add_label(1, "alice", "left")
+    trainer.train_episode()
+    trainer.train_episode()
+    assert trainer.store.counts()["pairs"] == 9
+    counts = trainer.store.queue_counts()
+    assert (counts["pairs_ready"], counts["pairs_retired"]) == (4, 4)  # 9 = 1 labelled + 4 retired + 4 waiting
+    lease = trainer.store.next_pair("bob")
+    assert lease.pair_id == 6  # the oldest of the 4 newest (6 to 9)
+    with pytest.raises(Exception, match="max-pairs-waiting"):
+        dataclasses.replace(tiny("dipper", tmp_path), max_pairs_waiting=-1).validate()
+
+
 def test_labels_are_picked_up_mid_episode_and_reported(tmp_path, monkeypatch):
     """A label stored by the web app's process reaches the DPO dataset at the next poll, before the
     episode ends, and status.json says which label the trainer has read (at most every 0.5 s)."""

@@ -106,6 +106,10 @@ class TrainConfig:
     """random pairing: episodes between feedback rounds (Algorithm 1: relabel D every g timesteps)"""
     pairs_per_feedback: int = 10
     """random pairing: distinct pairs formed (and labelled by a scripted teacher) each feedback round"""
+    max_pairs_waiting: int = 30
+    """--teacher none (people label): after each round of new pairs, the pairs still waiting for a
+    first answer beyond this many newest are retired (kept in the store, shown to nobody new), so
+    annotators label what the current policy does (0: keep every pair waiting)"""
     query_ratio: int = 1
     """label efficiency: candidate pairs formed for each pair sent to be labelled (1: every pair
     formed is sent; 3: one in three, so the labels last three times as long)"""
@@ -209,7 +213,7 @@ class TrainConfig:
         if not 0 < self.dpo_anchor_tau <= 1:
             raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
         for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads", "branch_near",
-                     "higher_plan_reach"):
+                     "higher_plan_reach", "max_pairs_waiting"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if self.query_selection == "uncertain" and self.algo not in LABEL_LEARNERS:

@@ -523,7 +523,8 @@ class Trainer:
 
     def send_pairs(self, pairs: list[tuple[Segment, Segment]]) -> None:
         """Store pairs (and their segments not stored yet), those ``select_queries`` keeps; a
-        scripted teacher labels them at once, within its budget."""
+        scripted teacher labels them at once, within its budget. For people (no teacher), the
+        waiting pairs beyond the ``max_pairs_waiting`` newest are retired (``Store.retire_waiting``)."""
         pairs = self.select_queries(pairs)
         if not pairs:
             return
@@ -533,6 +534,8 @@ class Trainer:
         pair_ids = self.store.add_pairs([(a.id, b.id) for a, b in pairs])
         self.sent_pairs = True
         if self.teacher is None:
+            if self.config.max_pairs_waiting:
+                self.store.retire_waiting(keep=self.config.max_pairs_waiting)
             return
         for pair_id, (left, right) in zip(pair_ids, pairs):
             if self.labels_given >= self.config.label_budget:

@@ -116,6 +116,8 @@ class StatsOut(BaseModel):
     pairs: int = Field(description="pairs in the store")
     pairs_ready: int = Field(description="pairs nobody has labelled yet")
     pairs_leased: int = Field(description="pairs on an annotator's screen right now (unexpired lease)")
+    pairs_retired: int = Field(description="pairs the trainer retired unlabelled, to keep the queue to its freshest "
+                                           "--max-pairs-waiting (kept in the store, shown to nobody new)")
     labels: int = Field(description="labels in the store, all annotators")
     env_steps: int = Field(description="from the trainer's status.json (0 until it writes one)")
     episodes: int

@@ -13,7 +13,8 @@ ZERO_TRAINING = {"env_steps": 0, "episodes": 0, "sac_updates": 0, "dpo_updates":
 
 def test_empty_run(client):
     assert client.get("/api/stats").json() == {
-        "segments": 0, "pairs": 0, "pairs_ready": 0, "pairs_leased": 0, "labels": 0, **ZERO_TRAINING}
+        "segments": 0, "pairs": 0, "pairs_ready": 0, "pairs_leased": 0, "pairs_retired": 0, "labels": 0,
+        **ZERO_TRAINING}
 
 
 def test_counts_follow_the_store(client, seed, store):
