@@ -161,6 +161,15 @@ def _host_names(host: str) -> tuple[str, ...]:
     return (name, socket.getfqdn(), *addresses)
 
 
+def _loopback(host: str) -> str:
+    """The address this machine reaches a server bound to ``host`` at (any-address binds: loopback)."""
+    if host in ("0.0.0.0", ""):
+        return "127.0.0.1"
+    if host == "::":
+        return "[::1]"
+    return f"[{host}]" if ":" in host else host
+
+
 def _start_view(env: str, host: str, port: int, run_dir: Path):
     """The 3-D research view on ``port``, or None (said on stdout) when it cannot start."""
     reason = _port_busy(host, port)
@@ -241,6 +250,8 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
         print(f"dipper: 3-D research view {view.url()} (the page's \"open in 3D\" shows a pair there)", flush=True)
     app = create_app(settings)
     app.state.viewer = view
+    if view is not None:  # its "Label in 3-D" panel answers through this server's own API
+        view.enable_labelling(f"http://{_loopback(host)}:{port}")
     app.state.trainer_health = trainer.health  # /api/health: degraded while the trainer is down
     try:
         # one worker process: the leases live in its memory (db/pair_queue.py); no access log per request

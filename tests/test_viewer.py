@@ -7,6 +7,7 @@ connects gets. ``tests/test_viewer_browser.py`` opens the same view in Chromium.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import queue
@@ -283,6 +284,65 @@ def test_the_api_shows_a_pair_in_the_view(trained, view):
         assert answer.status_code == 200, answer.text
         assert answer.json() == {"running": True, "port": view.port, "mode": "pair", "pair_id": 2}
     assert view.pair_id == 2
+
+
+@contextlib.contextmanager
+def app_on_loopback(app):
+    """``app`` under uvicorn on a free loopback port, in a thread; yields its URL."""
+    import uvicorn
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    wait_until(lambda: server.started, what="uvicorn")
+    try:
+        yield f"http://127.0.0.1:{sock.getsockname()[1]}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+        sock.close()
+
+
+def test_the_label_panel_answers_through_the_api_and_undoes(trained, view):
+    """The "Label in 3-D" panel leases a pair, shows it, stores the answer under the typed name
+    through the app's own API (real HTTP) and undoes it; the API's refusals reach the panel."""
+    from app.main import create_app
+    from app.settings import Settings
+
+    app = create_app(Settings.for_run(trained["run_dir"], admin_token="t", render_clips=False, undo_seconds=600))
+    app.state.viewer = view
+    with app_on_loopback(app) as url:
+        view.enable_labelling(url)
+        panel = view.labelling
+        assert all(button.disabled for button in panel.answers.values())  # live mode: nothing to answer
+        panel.next_pair()
+        assert "your name" in panel.status.content.lower() and view.mode == "live"
+        panel.name.value = "rita"
+        panel.next_pair()
+        pair_id = view.pair_id
+        assert view.mode == "pair" and pair_id is not None and f"Pair **{pair_id}**" in panel.status.content
+        assert not any(button.disabled for button in panel.answers.values())
+        panel.answer("left")
+        store = Store.for_run(trained["run_dir"])
+        try:
+            labels = store.label_records(include_retracted=True)
+            assert [(r.pair_id, r.annotator, r.preference) for r in labels] == [(pair_id, "rita", "left")]
+            assert labels[0].shown_at is not None  # the lease the panel took gave the showing time
+            assert view.pair_id != pair_id and not panel.undo_button.disabled  # the next pair is up
+            assert panel.status.content.startswith(f"Stored **left** for pair {pair_id} as rita.")
+            panel.undo()
+            assert view.pair_id == pair_id and "Undone" in panel.status.content
+            assert store.retracted_label_ids() == {labels[0].id} and panel.undo_button.disabled
+            panel.answer("right")  # answered anew
+            panel.name.value = "x" * 200  # the API's 422 reaches the panel
+            panel.next_pair()
+            assert "128" in panel.status.content
+            assert [(r.annotator, r.preference) for r in store.label_records()] == [("rita", "right")]
+        finally:
+            store.close()
+    assert app.state.internal_errors == 0
 
 
 # ---- dipper serve -----------------------------------------------------------------------------

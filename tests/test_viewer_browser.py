@@ -100,3 +100,71 @@ def test_the_view_renders_the_scene_in_chromium(tmp_path):
                 browser.close()
     finally:
         view.stop()
+
+
+def test_a_label_given_in_the_3d_panel_is_stored_under_that_name(tmp_path):
+    """In Chromium: type a name in the view's "Label in 3-D" panel, ask for a pair, answer it with the
+    panel's button, undo it: the store holds the label under that name, then its retraction."""
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.skip("Debian's chromium is not installed (apt-get install -y chromium; .ci/run does it)")
+    from playwright.sync_api import sync_playwright
+    from test_viewer import app_on_loopback
+
+    from app.main import create_app
+    from app.settings import Settings
+    from db import Store
+
+    config = TrainConfig(
+        run_dir=str(tmp_path / "run"), steps=225, teacher="none", segment_length=5, feedback_every=1,
+        pairs_per_feedback=2, pairing="random", lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+        higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1, eval_every=0)
+    train(config, progress=False)
+    view = ResearchView("maze", port=0, run_dir=tmp_path / "run")
+    app = create_app(Settings.for_run(tmp_path / "run", admin_token="t", render_clips=False))
+    app.state.viewer = view
+    store = Store.for_run(tmp_path / "run")
+    try:
+        with app_on_loopback(app) as url, sync_playwright() as playwright:
+            view.enable_labelling(url)
+            browser = playwright.chromium.launch(executable_path=chromium, headless=True, args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1000, "height": 800})
+                page.goto(view.url(), wait_until="load")
+                name = page.locator("xpath=//*[normalize-space(text())='Your name']/following::input[1]")
+                name.wait_for(timeout=90_000)
+                name.fill("orbiting-olga")
+                name.press("Enter")
+                deadline = time.monotonic() + 30
+                while view.labelling.name.value != "orbiting-olga":  # the panel sends the text to the server
+                    assert time.monotonic() < deadline, "the typed name never reached the server"
+                    time.sleep(0.1)
+                page.get_by_role("button", name="Next pair to label").click()
+                deadline = time.monotonic() + 30
+                while view.pair_id is None:
+                    assert time.monotonic() < deadline, f"no pair shown: {view.labelling.status.content}"
+                    time.sleep(0.1)
+                pair_id = view.pair_id
+                left = page.get_by_role("button", name="Left (orange) is better")
+                deadline = time.monotonic() + 30
+                while left.is_disabled():
+                    assert time.monotonic() < deadline, "the answers never woke up"
+                    time.sleep(0.1)
+                left.click()
+                deadline = time.monotonic() + 30
+                while not (labels := store.label_records()):
+                    assert time.monotonic() < deadline, f"no label stored: {view.labelling.status.content}"
+                    time.sleep(0.1)
+                assert [(r.pair_id, r.annotator, r.preference) for r in labels] == [(pair_id, "orbiting-olga", "left")]
+                page.get_by_role("button", name="Undo last answer").click()
+                deadline = time.monotonic() + 30
+                while not store.retracted_label_ids():
+                    assert time.monotonic() < deadline, f"the undo was not stored: {view.labelling.status.content}"
+                    time.sleep(0.1)
+                assert store.retracted_label_ids() == {labels[0].id} and view.pair_id == pair_id
+            finally:
+                browser.close()
+    finally:
+        store.close()
+        view.stop()
+    assert app.state.internal_errors == 0

@@ -4,7 +4,8 @@
 latest live rollout from the trainer (desired goal, numbered subgoal spheres, the achieved path,
 and per subgoal a segment from g_t to the achieved goal k steps later, coloured by that distance:
 the paper's subgoal distance of Fig. 3/4), and, on request from the labelling page, one pair of
-segments as two coloured ghost trajectories scrubbed together by one time slider.
+segments as two coloured ghost trajectories scrubbed together by one time slider; with
+``enable_labelling``, a panel to answer that pair (``app.viewer.labelling``).
 
 Every node is created once and then updated in place inside ``server.atomic()``; viser keeps the
 latest state of each node, so a browser that connects late gets the current scene, and every
@@ -30,6 +31,7 @@ import numpy as np
 import viser
 
 from trainer.legend import GOAL_RGBA, SUBGOAL_RGBA
+from app.viewer.labelling import LabellingPanel
 from app.viewer.rollouts import LiveRollout
 from app.viewer.scene import ModelScene, geom_rgba
 from db import Segment
@@ -232,6 +234,7 @@ class ResearchView:
         self.last_figures = 0.0
         self.metrics_mtime = 0.0
         self.curve_lines: list[str] = []  # the figures read from metrics.csv, kept between reads
+        self.labelling: LabellingPanel | None = None  # enable_labelling: answers given in the panel
 
         self.server.scene.set_up_direction("+z")
         position, look_at = initial_camera(self.unwrapped.camera)  # the clips' view, from a little further back
@@ -314,6 +317,12 @@ class ResearchView:
         def _(_event) -> None:
             self.follow.value = True  # its on_update shows the latest live rollout
 
+    def enable_labelling(self, api_url: str) -> None:
+        """Add the "Label in 3-D" panel: answers given in it go through the web app at ``api_url``
+        (``app.viewer.labelling``), as the labelling page's do."""
+        self.labelling = LabellingPanel(self, api_url)
+        self.labelling.pair_shown(self.pair_id)
+
     def _plot(self, title: str, stroke: str) -> viser.GuiUplotHandle:
         return self.server.gui.add_uplot(
             (np.zeros(1), np.zeros(1)),
@@ -360,6 +369,8 @@ class ResearchView:
         with self.lock:
             self.mode = "live"
             self.pair_id = None
+            if self.labelling is not None:
+                self.labelling.pair_shown(None)
             if self.recent:
                 self._show_rollout(self.recent[-1])
 
@@ -400,6 +411,8 @@ class ResearchView:
                 f"{self.tracks['left'].distances.mean():.3f} vs {self.tracks['right'].distances.mean():.3f} m")
             self._show_pair_walls(left, right)
             self._restart_playback(max(t.steps for t in self.tracks.values()))
+            if self.labelling is not None:
+                self.labelling.pair_shown(pair_id)
 
     def _show_pair_walls(self, left: Segment, right: Segment) -> None:
         """Fixed geoms of both scenes: in both as they are, in one only tinted with that side's colour."""
@@ -488,3 +501,5 @@ class ResearchView:
             thread.join(timeout=5)
         self.server.stop()
         self.env.close()
+        if self.labelling is not None:
+            self.labelling.close()

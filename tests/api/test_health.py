@@ -20,7 +20,7 @@ def test_openapi_documents_every_endpoint(client):
     assert set(spec["paths"]) == {
         "/api/health", "/api/pairs/next", "/api/pairs/{pair_id}", "/api/labels", "/api/labels/{label_id}", "/api/labels/export",
         "/api/segments/{segment_id}", "/api/clips/{clip_name}", "/api/stats",
-        "/api/annotators/stats", "/api/legend", "/api/events", "/api/viewer", "/api/viewer/pairs/{pair_id}",
+        "/api/annotators", "/api/annotators/timeline", "/api/annotators/stats", "/api/legend", "/api/events", "/api/viewer", "/api/viewer/pairs/{pair_id}",
     }
     label_in = spec["components"]["schemas"]["LabelIn"]
     assert label_in["properties"]["preference"]["enum"] == ["left", "right", "equal", "skip"]
@@ -28,6 +28,8 @@ def test_openapi_documents_every_endpoint(client):
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
     assert "409" in spec["paths"]["/api/labels"]["post"]["responses"]
     assert {"204", "403", "404", "409"} <= set(spec["paths"]["/api/labels/{label_id}"]["delete"]["responses"])
+    for admin_only in ("/api/annotators", "/api/annotators/timeline"):
+        assert spec["paths"][admin_only]["get"]["security"] == [{"HTTPBearer": []}]
 
 
 def test_unknown_route_and_method_are_json_4xx(client):
