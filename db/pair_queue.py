@@ -60,6 +60,7 @@ class PairQueue:
         self.overlap = overlap
         self._second: list[int] = []  # positions of overlapped pairs with exactly one labeller, in order
         self._retired: set[int] = set()  # pair ids the trainer retired: handed to nobody new
+        self._retired_upto = 0  # every position before it holds a retired pair
         self.pairs: list[tuple[int, int, int]] = []  # (pair id, left segment, right segment), oldest first
         self.last_pair_id = 0  # the largest pair id read from the store
         self.last_label_id = 0  # the largest label id read from the store
@@ -88,6 +89,7 @@ class PairQueue:
             self._skip_to.append(position + 1 if self._done(row[0]) else position)
             self.last_pair_id = row[0]
             self._wanted_twice(row[0])
+        self._advance_retired_upto()
 
     def add_labels(self, rows: Iterable[tuple[int, str]]) -> None:
         """(pair id, annotator) of new labels; each ends that annotator's lease on the pair."""
@@ -128,6 +130,11 @@ class PairQueue:
             if position is not None:  # else: marked when the pair is read
                 self._skip_to[position] = position + 1
                 self._wanted_twice(pair_id)
+        self._advance_retired_upto()
+
+    def _advance_retired_upto(self) -> None:
+        while self._retired_upto < len(self.pairs) and self.pairs[self._retired_upto][0] in self._retired:
+            self._retired_upto += 1
 
     def _done(self, pair_id: int) -> bool:
         """Off the unlabelled chain: labelled by someone, or retired."""
@@ -178,9 +185,10 @@ class PairQueue:
             if position is None:
                 position = self._first_free_unlabelled(annotator, now, avoid)
         if position is None:  # unlabelled pairs left are leased to others, so: pairs they did not label
-            mine = self._skip(self._labelled_from.get(annotator, 0),
+            floor = self._retired_upto  # (the leading retired pairs are nobody's to skip one by one)
+            mine = self._skip(max(self._labelled_from.get(annotator, 0), floor),
                               lambda pair_id: annotator in self._labellers.get(pair_id, ()) or pair_id in self._retired)
-            if mine:  # a name that labelled nothing keeps no state here
+            if mine > floor:  # past the floor only their own labels skip: a name that labelled nothing keeps no state
                 self._labelled_from[annotator] = mine
             position = self._first_free(mine, annotator, now, lambda pair_id: annotator not in
                                         self._labellers.get(pair_id, ()) and pair_id not in self._retired, avoid)

@@ -127,6 +127,21 @@ def test_with_overlap_two_annotators_answer_that_share_of_the_pairs_twice():
         PairQueue(overlap=1.5)
 
 
+def test_retired_pairs_cost_names_that_labelled_nothing_no_state():
+    queue = PairQueue()
+    queue.add_pairs([(i, 2 * i, 2 * i + 1) for i in range(1, 51)])
+    queue.retire(range(1, 41))  # the trainer kept the 10 newest
+    queue.add_labels([(45, "alice")])
+    assert queue._retired_upto == 40
+    for i in range(1_000):
+        lease = queue.next_pair(f"visitor-{i}", T0, lease_seconds=LEASE)
+        assert lease is None or lease.pair_id > 40
+        if lease is not None:
+            queue.add_labels([(lease.pair_id, f"visitor-{i}")])
+    assert set(queue._labelled_from) <= {f"visitor-{i}" for i in range(1_000)}
+    assert len(queue._labelled_from) <= 10  # only names whose own labels were skipped over
+
+
 def test_an_undone_pair_comes_back_first_and_again_after_its_lease_lapses():
     queue = PairQueue()
     queue.add_pairs([(1, 10, 11), (2, 12, 13)])
