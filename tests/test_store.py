@@ -185,14 +185,17 @@ def test_retired_pairs_go_to_nobody_new_and_stay_in_the_store(tmp_path, clock):
     (but its holder may still answer one), and every row stays."""
     rng = np.random.default_rng(6)
     server, trainer = Store.for_run(tmp_path), Store.for_run(tmp_path)
-    ids = trainer.add_segments([build_segment(rng) for _ in range(2)])
-    pair_ids = trainer.add_pairs([(ids[0], ids[1])] * 5)
+    ids = trainer.add_segments([build_segment(rng) for _ in range(10)])
+    pair_ids = trainer.add_pairs([(ids[2 * i], ids[2 * i + 1]) for i in range(5)])
     trainer.add_label(pair_ids[0], "alice", "left")  # labelled: never retired
     held = server.next_pair("bob", now=clock.now)
     assert held.pair_id == pair_ids[1]
     assert trainer.retire_waiting(keep=2) == 2  # pairs 2 and 3 of 5; 4 and 5 wait
     assert trainer.retire_waiting(keep=2) == 0
     assert server.queue_counts(clock.now)["pairs_ready"] == 2 and server.queue_counts()["pairs_retired"] == 2
+    from app.clip_worker import ready_segment_ids
+
+    assert ready_segment_ids(server, 10) == ids[6:]  # clips rendered ahead for the waiting pairs only
     clock.advance(0.1)
     time.sleep(0.06)  # past READ_EVERY_SECONDS: the server reads the retirements
     assert server.next_pair("carol", now=clock.now).pair_id == pair_ids[3]
