@@ -57,9 +57,9 @@ def clip_path(clip_dir: Path, segment_id: int) -> Path:
 
 
 def ready_segment_ids(store: Store, pairs: int) -> list[int]:
-    """Both segment ids of the ``pairs`` oldest unlabelled pairs (retired ones left out: nobody new
-    is shown them), in hand-out order, no repeats."""
-    unlabelled = ~exists().where(LabelRow.pair_id == PairRow.id)
+    """Both segment ids of the ``pairs`` oldest unlabelled pairs (an undone answer is none; retired
+    pairs left out: nobody new is shown them), in hand-out order, no repeats."""
+    unlabelled = ~exists().where(LabelRow.pair_id == PairRow.id, LabelRow.retracted_at.is_(None))
     query = (
         select(PairRow.segment_1_id, PairRow.segment_2_id)
         .where(unlabelled, PairRow.retired_at.is_(None))

@@ -196,6 +196,10 @@ def test_retired_pairs_go_to_nobody_new_and_stay_in_the_store(tmp_path, clock):
     from app.clip_worker import ready_segment_ids
 
     assert ready_segment_ids(server, 10) == ids[6:]  # clips rendered ahead for the waiting pairs only
+    undone = trainer.add_label(pair_ids[4], "zoe", "left", answered_at=clock.now)
+    assert ready_segment_ids(server, 10) == ids[6:8]
+    trainer.retract_label(undone, "zoe", now=clock.now)
+    assert ready_segment_ids(server, 10) == ids[6:]  # an undone answer leaves the pair waiting
     clock.advance(0.1)
     time.sleep(0.06)  # past READ_EVERY_SECONDS: the server reads the retirements
     assert server.next_pair("carol", now=clock.now).pair_id == pair_ids[3]
