@@ -100,6 +100,7 @@ class LabellingPanel:
             return
         self.last = (response.json()["label_id"], pair_id, annotator)
         self.undo_button.disabled = False
+        self.pair_shown(None)  # answered: the answers wake up again with the next pair shown
         self.next_pair()
         self.status.content = f"Stored **{preference}** for pair {pair_id} as {annotator}. " + self.status.content
 
