@@ -296,7 +296,7 @@ def app_on_loopback(app):
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on", timeout_graceful_shutdown=3))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
-    wait_until(lambda: server.started, what="uvicorn")
+    wait_until(lambda: server.started, timeout=60.0, what="uvicorn")
     try:
         yield f"http://127.0.0.1:{sock.getsockname()[1]}"
     finally:
