@@ -161,7 +161,11 @@ def test_a_label_given_in_the_3d_panel_is_stored_under_that_name(tmp_path):
                 while not store.retracted_label_ids():
                     assert time.monotonic() < deadline, f"the undo was not stored: {view.labelling.status.content}"
                     time.sleep(0.1)
-                assert store.retracted_label_ids() == {labels[0].id} and view.pair_id == pair_id
+                assert store.retracted_label_ids() == {labels[0].id}
+                # the panel stores the retraction first and then shows the undone pair again
+                while view.pair_id != pair_id:
+                    assert time.monotonic() < deadline, f"the undone pair is not shown again: {view.pair_id}"
+                    time.sleep(0.1)
             finally:
                 browser.close()
     finally:
