@@ -307,3 +307,36 @@ class TrainConfig:
                 f"run folder {self.resolved_run_dir()} was made by another config ({shown}); "
                 "rerun with the same flags to resume, or pick a new --run-dir"
             )
+
+
+MAZE_PLAN = {"higher_arch": "plan", "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
+"""The maze's π_U by default (label learners but dipper-reparam): a categorical over the free cells within
+3 maze steps of the gripper or the goal (``trainer.higher.MazePlanner``), its mode the goal at the start,
+8 DPO steps an episode while labels last. Measured (README, ninth round): 0.78 success over 3 seeds in
+45 minutes against HIER's 0.33."""
+MAZE_BRANCH = {"pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,
+               "branches_per_episode": 1}
+"""The maze's pairs by default, with the plan π_U: once an episode, two cells within 3 maze steps drawn
+from the saved state beside π_U's mode, k steps each, so a label compares subgoals from one state."""
+PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo != "dipper-reparam")
+"""The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised draw)."""
+
+
+def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
+                  base: TrainConfig | None = None) -> TrainConfig:
+    """The defaults of `dipper train --env ENV --algo ALGO` (``base``'s other fields): on the maze, a
+    label learner gets ``MAZE_PLAN`` and ``MAZE_BRANCH``; every other task and algo, the dataclass's.
+
+    ``given`` holds the flags the user passed that a group depends on (``higher_arch``, ``pairing``,
+    ``segment_length``): a group is left out when one of them asks for something else (for example
+    ``--pairing same-start`` keeps the plan π_U and drops the branch settings), so no default
+    contradicts an explicit flag.
+    """
+    given = given or {}
+    config = dataclasses.replace(base or TrainConfig(), env=env, algo=algo)
+    if env != "maze" or algo not in PLAN_LEARNERS or given.get("higher_arch", "plan") != "plan":
+        return config
+    changes = dict(MAZE_PLAN)
+    if given.get("pairing", "branch") == "branch" and given.get("segment_length", 0) in (0, 1):
+        changes.update(MAZE_BRANCH)
+    return dataclasses.replace(config, **changes)
