@@ -83,3 +83,14 @@ class LabelRow(Base):
     answered_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     retracted_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)  # undone then
 
+
+
+class DemandRow(Base):
+    """One row (id 1): when an annotator last asked for a pair and got none (a 204 from
+    ``GET /api/pairs/next``). The trainer reads it at each label poll and, with random pairing, forms
+    a feedback round then instead of waiting for ``--feedback-every`` episodes."""
+
+    __tablename__ = "demand"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    wanted_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))

@@ -29,13 +29,14 @@ from sqlalchemy.orm import sessionmaker
 from sqlalchemy.schema import CreateIndex, CreateTable
 
 from db.label_writer import LABELS, DuplicateLabelError, LabelStoreError, LabelWriter, UnknownPairError
-from db.models import Base, PairRow, SegmentRow, utcnow
+from db.models import Base, DemandRow, PairRow, SegmentRow, utcnow
 from db.pair_queue import Lease, PairQueue
 from db.schemas import Segment, preference_probability
 
 DATABASE_FILE = "dipper.db"
 PAIRS = PairRow.__table__
 READ_EVERY_SECONDS = 0.05  # how stale next_pair may be about pairs and labels other processes store
+WANT_EVERY_SECONDS = 1.0  # ``want_pairs`` writes the demand at most this often (a 204 per poll costs no write)
 
 _PAIRS_AFTER = (select(PAIRS.c.id, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
                 .where(PAIRS.c.id > bindparam("after")).order_by(PAIRS.c.id))
@@ -43,6 +44,8 @@ _RETIRED_SINCE = (select(PAIRS.c.id, PAIRS.c.retired_at)
                   .where(PAIRS.c.retired_at.is_not(None), PAIRS.c.retired_at >= bindparam("since")))
 _STANDING = LABELS.c.retracted_at.is_(None)  # a label that was not undone
 _ACTIVE = PAIRS.c.retired_at.is_(None)  # a pair that was not retired
+_WAITING = select(func.count()).select_from(PAIRS).where(
+    ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING), _ACTIVE)  # unlabelled, not retired
 _LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
                  .where(LABELS.c.id > bindparam("after"), _STANDING).order_by(LABELS.c.id))
 
@@ -232,6 +235,7 @@ class Store:
         self._read_at = -float("inf")  # time.monotonic() of the queue's last read of the store
         self._retired_since = dt.datetime.min.replace(tzinfo=dt.timezone.utc)  # newest retired_at read
         self._writer = LabelWriter(self.engine, on_commit=self._labels_committed)
+        self._wanted_at = -float("inf")  # time.monotonic() of this process's last demand written
 
     @classmethod
     def for_run(cls, run_dir: str | os.PathLike) -> "Store":
@@ -451,12 +455,33 @@ class Store:
         """``pairs_ready``: pairs nobody has labelled yet (retired ones left out); ``pairs_leased``:
         pairs on someone's screen now; ``pairs_retired``: pairs the trainer retired unlabelled."""
         now = as_utc(now) if now is not None else utcnow()
-        unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)
         with self.engine.connect() as connection:
-            ready = connection.execute(select(func.count()).select_from(PAIRS).where(unlabelled, _ACTIVE)).scalar_one()
+            ready = connection.execute(_WAITING).scalar_one()
             retired = connection.execute(select(func.count()).select_from(PAIRS).where(~_ACTIVE)).scalar_one()
         with self._queue_lock:
             return {"pairs_ready": ready, "pairs_leased": self._queue.leased(now), "pairs_retired": retired}
+
+    def pairs_waiting(self) -> int:
+        """Pairs nobody has labelled yet, retired ones left out (``queue_counts``' ``pairs_ready``)."""
+        with self.engine.connect() as connection:
+            return connection.execute(_WAITING).scalar_one()
+
+    def want_pairs(self, now: dt.datetime | None = None) -> bool:
+        """Record that an annotator asked for a pair and got none (at most every
+        ``WANT_EVERY_SECONDS`` from this process); True when it wrote."""
+        if time.monotonic() - self._wanted_at < WANT_EVERY_SECONDS:
+            return False
+        self._wanted_at = time.monotonic()
+        now = as_utc(now) if now is not None else utcnow()
+        with self._sessions.begin() as session:
+            session.merge(DemandRow(id=1, wanted_at=now))
+        return True
+
+    def pairs_wanted_at(self) -> dt.datetime | None:
+        """When an annotator last got no pair (``want_pairs``), or None if none ever did."""
+        with self._sessions() as session:
+            moment = session.scalar(select(DemandRow.wanted_at).where(DemandRow.id == 1))
+        return None if moment is None else as_utc(moment)
 
     def label_records(
         self, after: int = 0, limit: int | None = None, include_retracted: bool = False

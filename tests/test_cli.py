@@ -202,3 +202,52 @@ def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
         assert row["held_out_accuracy"] == "nan"
     else:
         assert pairs == 5 and int(row["labels"]) == 5 and int(row["dpo_updates"]) > 0
+
+
+RECIPE = {"higher_arch": "plan", "pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,
+          "branches_per_episode": 1, "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
+PLAIN = {"higher_arch": "mlp", "pairing": "same-start", "branch_against": "draw", "branch_near": 0, "branch_candidates": 1,
+         "branches_per_episode": 3, "higher_plan_reach": 0, "higher_init_log_std": -1.0, "higher_updates": 2}
+
+
+@pytest.mark.parametrize(("env", "algo", "given", "expected"), [
+    ("maze", "dipper-feasible", {}, RECIPE),
+    ("maze", "dipper-no-v", {}, RECIPE),
+    ("maze", "hier", {}, PLAIN),  # HIER's π_U is SAC's: the plan π_U and branch pairs are DIPPER's
+    ("maze", "dipper-reparam", {}, PLAIN),  # its feasibility gradient needs a reparameterised draw
+    ("push", "dipper-feasible", {}, PLAIN),
+    ("maze", "dipper-feasible", {"higher_arch": "mlp"}, PLAIN),
+    # an explicit pairing or segment length keeps the plan π_U and leaves the branch settings out
+    ("maze", "dipper-feasible", {"pairing": "same-start"},
+     {**RECIPE, **{k: PLAIN[k] for k in ("pairing", "branch_against", "branch_near", "branch_candidates",
+                                         "branches_per_episode")}}),
+    ("maze", "dipper-feasible", {"segment_length": 3},
+     {**RECIPE, **{k: PLAIN[k] for k in ("pairing", "branch_against", "branch_near", "branch_candidates",
+                                         "branches_per_episode")}}),
+])
+def test_task_defaults_depend_on_the_task_the_algo_and_the_switches_given(env, algo, given, expected):
+    from trainer.config import task_defaults
+
+    config = task_defaults(env, algo, given)
+    assert {k: getattr(config, k) for k in expected} == expected
+    config = config.__class__(**{**config.__dict__, **given})  # the flags as tyro fills them in
+    config.validate()  # no default contradicts a flag given
+
+
+@pytest.mark.parametrize(("flags", "expected"), [
+    ([], RECIPE),
+    (["--algo", "hier"], PLAIN),
+    (["--pairing=same-start"], {**RECIPE, "pairing": "same-start", "branch_against": "draw", "branch_near": 0,
+                                "branch_candidates": 1, "branches_per_episode": 3}),
+])
+def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_path):
+    run_dir = tmp_path / "run"
+    result = dipper("train", "--env", "maze", "--steps", "0", "--run-dir", str(run_dir), "--eval-episodes", "1",
+                    "--lower.hidden", "32", "--lower.layers", "1", "--higher-hidden", "32", "--higher-layers", "1",
+                    "--torch-threads", "1", *flags)
+    assert result.returncode == 0, result.stderr
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert {k: saved[k] for k in expected} == expected
+    shown = dipper("train", "--env", "maze", *flags, "--help")
+    assert shown.returncode == 0
+    assert f"(default: {expected['pairing']})" in shown.stdout  # --help shows the defaults that apply

@@ -53,19 +53,51 @@ def test_without_a_teacher_only_the_newest_pairs_wait(tmp_path):
     older unlabelled ones are retired (kept), and a labelled pair is never retired."""
     import dataclasses
 
-    trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", max_pairs_waiting=4),
-                      Store.for_run(tmp_path))
+    trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", max_pairs_waiting=4,
+                                          pairs_per_feedback=3), Store.for_run(tmp_path))
     trainer.train_episode()
-    trainer.store.add_label(1, "alice", "left")
     trainer.train_episode()
     trainer.train_episode()
     assert trainer.store.counts()["pairs"] == 9
     counts = trainer.store.queue_counts()
-    assert (counts["pairs_ready"], counts["pairs_retired"]) == (4, 4)  # 9 = 1 labelled + 4 retired + 4 waiting
+    assert (counts["pairs_ready"], counts["pairs_retired"]) == (4, 5)  # the 4 newest (6 to 9) wait
+    trainer.store.add_label(9, "alice", "left")
+    trainer.train_episode()  # 10 to 12: of 6, 7, 8, 10, 11, 12 the 4 newest wait
+    counts = trainer.store.queue_counts()  # 12 = 1 labelled (never retired) + 7 retired + 4 waiting
+    assert trainer.store.counts()["pairs"] == 12 and (counts["pairs_ready"], counts["pairs_retired"]) == (4, 7)
     lease = trainer.store.next_pair("bob")
-    assert lease.pair_id == 6  # the oldest of the 4 newest (6 to 9)
+    assert lease.pair_id == 8  # the oldest of the 4 newest unlabelled (8, 10, 11, 12); 9 is labelled
     with pytest.raises(Exception, match="max-pairs-waiting"):
         dataclasses.replace(tiny("dipper", tmp_path), max_pairs_waiting=-1).validate()
+
+
+def test_pairs_on_demand_when_an_annotator_waits_or_few_pairs_wait(tmp_path, monkeypatch):
+    """Random pairing, people labelling: a label poll forms a feedback round (not waiting for
+    --feedback-every episodes) when fewer than --pairs-per-feedback pairs wait for an answer, or when
+    an annotator got a 204 since the last such round; each 204 is acted on once."""
+    import dataclasses
+
+    import trainer.train as train_module
+
+    monkeypatch.setattr(train_module, "LABEL_POLL_SECONDS", 0.0)
+    trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", feedback_every=1000,
+                                          pairs_per_feedback=3, max_pairs_waiting=0), Store.for_run(tmp_path))
+    trainer.train_episode()  # the first round, as soon as there are segments (3: every pair of them)
+    trainer.train_episode()  # 3 wait, nobody asked: no round; its segments make new pairs possible
+    assert trainer.store.counts()["pairs"] == 3
+    trainer.poll_labels()
+    assert trainer.store.counts()["pairs"] == 3  # 3 wait, nobody asked: nothing new
+    web = Store.for_run(tmp_path)  # the web app's process
+    for name in ("alice", "bob"):
+        web.add_label(web.next_pair(name).pair_id, name, "left")
+    trainer.poll_labels()  # 1 pair waits, fewer than 3: a round at once
+    assert trainer.store.counts()["pairs"] == 6 and trainer.store.pairs_waiting() == 4
+    assert web.want_pairs()  # carol got a 204 (pairs 3 to 6 are leased to others, say)
+    trainer.poll_labels()
+    assert trainer.store.counts()["pairs"] == 9
+    trainer.poll_labels()  # that 204 was answered; 7 wait
+    assert trainer.store.counts()["pairs"] == 9
+    web.close()
 
 
 def test_labels_are_picked_up_mid_episode_and_reported(tmp_path, monkeypatch):

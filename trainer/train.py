@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
+import datetime as dt
 import dataclasses
 import json
 import os
@@ -250,6 +251,7 @@ class Trainer:
         self.retracted_label_ids: set[int] = set()  # labels undone in the store, dropped from the datasets
         self.status_dir: Path | None = None  # where poll_labels reports what it read (train() sets it)
         self._polled_at = -float("inf")
+        self._demand_seen: dt.datetime | None = None  # the store's last demand (``pairs_wanted``) acted on
         self.sent_pairs = False  # this process has sent no pairs yet
         # random pairing: segments of the last feedback_every episodes; a segment may appear in
         # several pairs, a pair of segments only once (sent_keys)
@@ -543,11 +545,12 @@ class Trainer:
             self.store.add_label(pair_id, TEACHER_NAME, self.teacher.label(left.step_rewards, right.step_rewards))
             self.labels_given += 1
 
-    def feedback_round(self) -> None:
+    def feedback_round(self, on_demand: bool = False) -> None:
         """Random pairing: distinct pairs of recent segments, none sent before; the first round
-        waits until the segments at hand make ``pairs_per_feedback`` distinct pairs."""
+        waits until the segments at hand make ``pairs_per_feedback`` distinct pairs (``on_demand``,
+        an annotator waiting: as many as there are, from two segments on)."""
         n, wanted = len(self.candidates), self.config.pairs_per_feedback
-        if n * (n - 1) // 2 < wanted:
+        if n * (n - 1) // 2 < (1 if on_demand else wanted):
             return
         key = lambda s: (s.episode, s.start_step)  # noqa: E731  (unique per segment of this process)
         unsent = [(i, j) for i in range(n) for j in range(i + 1, n)
@@ -600,6 +603,20 @@ class Trainer:
         self._polled_at = now
         if self.ingest_labels() and self.status_dir is not None:
             self.write_status(self.status_dir)
+        if self.pairs_wanted():
+            self.feedback_round(on_demand=True)
+
+    def pairs_wanted(self) -> bool:
+        """Pairs on demand (random pairing, labels from people): True when an annotator got no
+        pair since the last time this said so (``Store.want_pairs``, a 204 of ``GET
+        /api/pairs/next``), or fewer than ``pairs_per_feedback`` pairs wait for a first answer."""
+        if self.teacher is not None or self.config.pairing != "random" or self.pairless or not self.sent_pairs:
+            return False  # (before the first round: that one comes at the end of the next episode)
+        wanted = self.store.pairs_wanted_at()
+        if wanted is not None and wanted != self._demand_seen:
+            self._demand_seen = wanted
+            return True
+        return self.store.pairs_waiting() < self.config.pairs_per_feedback
 
     def _segment(self, segment_id: int) -> Segment:
         if segment_id not in self.segment_cache:

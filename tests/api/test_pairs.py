@@ -37,6 +37,19 @@ def test_no_pairs_is_204_with_no_body(client):
     assert response.status_code == 204 and response.content == b""
 
 
+def test_a_204_tells_the_trainer_that_pairs_are_wanted(client, store, seed):
+    """The store records when an annotator got no pair (the trainer's cue for pairs on demand), at
+    most once a second however often people ask; a pair handed out records nothing."""
+    seed(1)
+    assert next_pair(client, "alice").status_code == 200
+    assert store.pairs_wanted_at() is None
+    assert next_pair(client, "bob").status_code == 204
+    first = store.pairs_wanted_at()
+    assert first is not None and (dt.datetime.now(dt.timezone.utc) - first) < dt.timedelta(seconds=30)
+    assert next_pair(client, "bob").status_code == 204  # within the second: no second write
+    assert store.pairs_wanted_at() == first
+
+
 def test_two_annotators_get_different_pairs(client, seed):
     _, pair_ids = seed(2)
     assert next_pair(client, "alice").json()["pair_id"] == pair_ids[0]

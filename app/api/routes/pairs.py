@@ -3,7 +3,7 @@ what the page says about a pair (its task, and whether both clips start alike)."
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Query, Response, status
+from fastapi import APIRouter, BackgroundTasks, HTTPException, Path, Query, Response, status
 
 from app.api.deps import NowDep, SettingsDep, StoreDep
 from app.api.schemas import MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
@@ -21,7 +21,8 @@ def clip_ref(segment_id: int) -> ClipRef:
     summary="Lease the next pair to label",
     response_model=NextPairOut,
     responses={
-        status.HTTP_204_NO_CONTENT: {"description": "no pair is ready for this annotator now; ask again later"},
+        status.HTTP_204_NO_CONTENT: {"description": "no pair is ready for this annotator now; ask again later "
+                                     "(the trainer is told, and with random pairing forms pairs at once)"},
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"},
     },
 )
@@ -30,6 +31,7 @@ async def next_pair(
     settings: SettingsDep,
     now: NowDep,
     annotator: Annotated[AnnotatorName, Query(description="who will label; 1 to 128 characters")],
+    background: BackgroundTasks,
 ) -> NextPairOut | Response:
     """The pair this annotator should label next, leased to them for `lease_seconds` (default 60).
 
@@ -37,12 +39,15 @@ async def next_pair(
     labelled, else the oldest pair others labelled but they did not. A pair they labelled never
     comes back. A pair leased to another annotator is not handed out until the lease expires,
     even when nothing else is left (then 204), so two people never label one pair at once by
-    accident. Answer with `POST /api/labels`; the label's `shown_at` is this first showing.
+    accident. Answer with `POST /api/labels`; the label's `shown_at` is this first showing. A 204
+    is recorded (after the answer, at most once a second) for the trainer: with random pairing it
+    forms a feedback round at its next label poll instead of waiting for `--feedback-every` episodes.
     """
     # On the event loop, not the thread pool: leases are in memory and the store only reads the
     # few pairs and labels added since the last call (db/pair_queue.py), far less than a thread hop.
     lease = store.next_pair(annotator, now=now, lease_seconds=settings.lease_seconds)
     if lease is None:
+        background.add_task(store.want_pairs)  # a write: off the event loop, after the answer
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     return NextPairOut(
         pair_id=lease.pair_id,
