@@ -82,7 +82,7 @@ def test_pairs_on_demand_when_an_annotator_waits_or_few_pairs_wait(tmp_path, mon
     monkeypatch.setattr(train_module, "LABEL_POLL_SECONDS", 0.0)
     trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", feedback_every=1000,
                                           pairs_per_feedback=3, max_pairs_waiting=0), Store.for_run(tmp_path))
-    trainer.train_episode()  # the first round, as soon as there are segments (3: every pair of them)
+    trainer.train_episode()  # the first round, as soon as two segments make a pair (3: every pair of them)
     trainer.train_episode()  # 3 wait, nobody asked: no round; its segments make new pairs possible
     assert trainer.store.counts()["pairs"] == 3
     trainer.poll_labels()

@@ -610,8 +610,8 @@ class Trainer:
         """Pairs on demand (random pairing, labels from people): True when an annotator got no
         pair since the last time this said so (``Store.want_pairs``, a 204 of ``GET
         /api/pairs/next``), or fewer than ``pairs_per_feedback`` pairs wait for a first answer."""
-        if self.teacher is not None or self.config.pairing != "random" or self.pairless or not self.sent_pairs:
-            return False  # (before the first round: that one comes at the end of the next episode)
+        if self.teacher is not None or self.config.pairing != "random" or self.pairless:
+            return False
         wanted = self.store.pairs_wanted_at()
         if wanted is not None and wanted != self._demand_seen:
             self._demand_seen = wanted
