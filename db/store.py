@@ -44,8 +44,8 @@ _RETIRED_SINCE = (select(PAIRS.c.id, PAIRS.c.retired_at)
                   .where(PAIRS.c.retired_at.is_not(None), PAIRS.c.retired_at >= bindparam("since")))
 _STANDING = LABELS.c.retracted_at.is_(None)  # a label that was not undone
 _ACTIVE = PAIRS.c.retired_at.is_(None)  # a pair that was not retired
-_WAITING = select(func.count()).select_from(PAIRS).where(
-    ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING), _ACTIVE)  # unlabelled, not retired
+_UNLABELLED = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)  # a pair with no standing label
+_WAITING = select(func.count()).select_from(PAIRS).where(_UNLABELLED, _ACTIVE)  # unlabelled, not retired
 _LABELS_AFTER = (select(LABELS.c.id, LABELS.c.pair_id, LABELS.c.annotator)
                  .where(LABELS.c.id > bindparam("after"), _STANDING).order_by(LABELS.c.id))
 
@@ -306,9 +306,8 @@ class Store:
         newest: nobody new is shown them (an annotator holding one may still answer it); nothing is
         deleted. Returns how many were retired (``--max-pairs-waiting``: people label the current policy)."""
         now = as_utc(now) if now is not None else utcnow()
-        unlabelled = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)
         with self.engine.begin() as connection:
-            old = connection.execute(select(PAIRS.c.id).where(_ACTIVE, unlabelled).order_by(PAIRS.c.id.desc())
+            old = connection.execute(select(PAIRS.c.id).where(_ACTIVE, _UNLABELLED).order_by(PAIRS.c.id.desc())
                                      .offset(keep)).scalars().all()
             if not old:
                 return 0
