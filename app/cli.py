@@ -7,7 +7,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
@@ -173,6 +173,31 @@ def _loopback(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+def _is_loopback(host: str) -> bool:
+    """Whether ``host`` is reached from this machine only (127.0.0.0/8, ::1, localhost)."""
+    import ipaddress
+
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to, others may reach it
+
+
+def _auth_mode(auth: str | None, env_auth: str, host: str) -> str:
+    """The annotator check ``dipper serve`` runs with: ``--auth``, else DIPPER_AUTH, else tokens off
+    loopback and none on it. No check off loopback is refused (exit 2)."""
+    mode = auth or env_auth or ("none" if _is_loopback(host) else "tokens")
+    if mode == "none" and not _is_loopback(host):
+        raise ConfigError(
+            f"--host {host} lets other machines reach the labelling API, and --auth none would take labels under "
+            "any name from anyone: drop --auth none (tokens is the default off loopback: give each person a link "
+            "from `dipper annotators add NAME --run-dir DIR`), or serve on --host 127.0.0.1 behind a reverse proxy"
+        )
+    return mode
+
+
 def _start_view(env: str, host: str, port: int, run_dir: Path):
     """The 3-D research view on ``port``, or None (said on stdout) when it cannot start."""
     reason = _port_busy(host, port)
@@ -195,6 +220,7 @@ def serve(
     viser_port: int = 8080,
     undo_seconds: float = 600.0,
     overlap: float = 0.0,
+    auth: Literal["none", "tokens"] | None = None,
 ) -> None:
     """Start the trainer, the labelling web app and print the page's address.
 
@@ -210,6 +236,9 @@ def serve(
         undo_seconds: how long after answering an annotator may undo the answer (0: never).
         overlap: share of pairs (0 to 1) handed to a second annotator once one answered, before any
             fresh pair: their answers show agreement (GET /api/annotators) and join into one soft label.
+        auth: tokens: an annotator asks for pairs and labels only with their personal token (a link
+            from `dipper annotators add`); none: any name labels. Default: tokens when --host is not
+            a loopback address (none there is refused), else none (or DIPPER_AUTH).
     """
     from trainer.run_lock import hold_run_dir
     from trainer.train import prepare_run_dir
@@ -218,11 +247,12 @@ def serve(
     run_dir, _ = prepare_run_dir(config)  # a bad folder fails here, before anything starts
     config.run_dir = str(run_dir)
     with hold_run_dir(run_dir, "dipper serve"):  # one owner per run folder; its trainer child runs under it
-        _serve(config, run_dir, host, port, viser_port, undo_seconds, overlap)
+        _serve(config, run_dir, host, port, viser_port, undo_seconds, overlap, auth)
 
 
 def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port: int, undo_seconds: float,
-           overlap: float) -> None:
+           overlap: float, auth: str | None = None) -> None:
+    import os
     import dataclasses
     import multiprocessing
 
@@ -234,7 +264,8 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
     _check_port_free(host, port, "--port")
     try:
         settings = Settings.from_env(run_dir=run_dir)
-        settings = dataclasses.replace(settings, undo_seconds=undo_seconds, overlap=overlap,
+        mode = _auth_mode(auth, settings.auth if os.environ.get("DIPPER_AUTH", "").strip() else "", host)
+        settings = dataclasses.replace(settings, undo_seconds=undo_seconds, overlap=overlap, auth=mode,
                                        allowed_hosts=settings.allowed_hosts + _host_names(host))
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None
@@ -247,6 +278,10 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
     print(f"dipper: labelling page {page}   API docs {page}docs   run folder {run_dir}", flush=True)
     if settings.admin_token_generated:
         print(f"dipper: admin token for GET /api/labels/export: {settings.admin_token}", flush=True)
+    if settings.auth == "tokens":
+        print(f"dipper: annotators label with a personal link only (--auth tokens): make one with "
+              f"`dipper annotators add NAME --run-dir {run_dir} --url {page.rstrip('/')}` or POST /api/annotators",
+              flush=True)
     view = _start_view(config.env, host, viser_port, run_dir)
     if view is not None:
         view.attach(rollout_queue)
@@ -254,7 +289,7 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
     app = create_app(settings)
     app.state.viewer = view
     if view is not None:  # its "Label in 3-D" panel answers through this server's own API
-        view.enable_labelling(f"http://{_loopback(host)}:{port}")
+        view.enable_labelling(f"http://{_loopback(host)}:{port}", tokens=settings.auth == "tokens")
     app.state.trainer_health = trainer.health  # /api/health: degraded while the trainer is down
     try:
         # one worker process: the leases live in its memory (db/pair_queue.py); no access log per request
@@ -272,6 +307,7 @@ def label(
     idle_timeout: float = 30.0,
     teacher: TeacherConfig = TeacherConfig(),
     seed: int = 0,
+    token: str | None = None,
 ) -> None:
     """Label pairs over HTTP as a scripted person would, through the REST API only.
 
@@ -282,6 +318,7 @@ def label(
         idle_timeout: seconds to wait for a new pair before stopping.
         teacher: the B-Pref teacher model the answers follow.
         seed: seed of the teacher's random choices.
+        token: the annotator's personal token (a server with --auth tokens; `dipper annotators add`).
     """
     from app.labeller import LabellerError, label_over_http
     from trainer.teacher import ScriptedTeacher
@@ -293,12 +330,65 @@ def label(
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     try:
-        given = label_over_http(url, annotator, teacher_model, max_labels, idle_timeout)
+        given = label_over_http(url, annotator, teacher_model, max_labels, idle_timeout, token=token)
     except LabellerError as exc:
         raise ConfigError(str(exc)) from None
     except OSError as exc:  # httpx.ConnectError and friends
         raise ConfigError(f"cannot reach {url} ({exc}); start `dipper serve` or fix --url") from None
     print(json.dumps({"annotator": annotator, "labels": given}))
+
+
+def annotators(
+    action: Annotated[Literal["add", "list"], tyro.conf.Positional],
+    name: Annotated[str | None, tyro.conf.Positional] = None,
+    run_dir: str = "",
+    url: str = "http://127.0.0.1:8000",
+) -> None:
+    """Personal links for annotators: `add NAME` makes NAME a token and prints it with the page's link
+    (JSON: annotator, token, url); `list` prints who has one. With `dipper serve --auth tokens` (the
+    default off loopback) only that link labels under NAME. Works while the server runs.
+
+    Args:
+        action: add (a new link) or list (the names with one).
+        name: add: the name the person's labels are stored under.
+        run_dir: the run folder (`dipper serve --run-dir`) whose store keeps the links.
+        url: the address people reach the labelling page at (the link starts with it).
+    """
+    from pydantic import TypeAdapter, ValidationError
+
+    from app.api.routes.annotators import personal_link
+    from app.api.schemas import AnnotatorName
+    from db import DuplicateAnnotatorError, Store
+
+    folder = Path(run_dir)
+    if not run_dir or not folder.is_dir():
+        raise ConfigError(f"run folder {run_dir!r} does not exist; pass the --run-dir of your `dipper serve`")
+    if action == "list":
+        if name is not None:
+            raise ConfigError(f"`dipper annotators list` takes no name (got {name!r}); use `dipper annotators add {name}`")
+        store = Store.for_run(folder)
+        try:
+            links = store.annotators_with_links()
+        finally:
+            store.close()
+        print(json.dumps([{"annotator": who, "created_at": when.isoformat()} for who, when in links]))
+        return
+    if name is None:
+        raise ConfigError("say who the link is for: `dipper annotators add NAME --run-dir DIR`")
+    try:
+        name = TypeAdapter(AnnotatorName).validate_python(name)
+    except ValidationError as exc:
+        raise ConfigError(f"annotator name {name!r} is not usable ({exc.errors()[0]['msg']}): use 1 to 128 "
+                          "visible characters, with no control characters") from None
+    store = Store.for_run(folder)
+    try:
+        token = store.add_annotator(name)
+    except DuplicateAnnotatorError:
+        raise ConfigError(f"{name!r} has a personal link already (its token is shown only when it is made); "
+                          "give the person that link, or make one under another name") from None
+    finally:
+        store.close()
+    print(json.dumps({"annotator": name, "token": token, "url": personal_link(url, name, token)}))
 
 
 def export(run_dir: str, out: str | None = None) -> None:
@@ -444,6 +534,7 @@ def main(argv: list[str] | None = None) -> None:
         "eval": eval,
         "serve": _with_task_defaults(serve, args),
         "label": label,
+        "annotators": annotators,
         "export": export,
         "demo": demo,
         "sweep": sweep,

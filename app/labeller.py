@@ -19,9 +19,11 @@ class LabellerError(RuntimeError):
 
 
 def label_over_http(url: str, annotator: str, teacher: ScriptedTeacher, max_labels: int | None,
-                    idle_timeout: float, poll: float = 0.2, on_label=None) -> int:
-    """Label until ``max_labels`` are given or no pair came for ``idle_timeout`` seconds; returns the count."""
-    with httpx.Client(base_url=url.rstrip("/"), timeout=30.0) as client:
+                    idle_timeout: float, poll: float = 0.2, on_label=None, token: str | None = None) -> int:
+    """Label until ``max_labels`` are given or no pair came for ``idle_timeout`` seconds; returns the
+    count. ``token``: the annotator's personal token, for a server with ``--auth tokens``."""
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    with httpx.Client(base_url=url.rstrip("/"), timeout=30.0, headers=headers) as client:
         return label_pairs(client, annotator, teacher, max_labels, idle_timeout, poll, on_label)
 
 

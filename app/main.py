@@ -46,6 +46,7 @@ TAGS = [
     {"name": "health", "description": "is the server up"},
     {"name": "pairs", "description": "pairs handed out to annotators, with leases"},
     {"name": "labels", "description": "answers, and their export (admin token)"},
+    {"name": "annotators", "description": "personal links: with `--auth tokens` an annotator labels only with theirs"},
     {"name": "segments", "description": "what a segment holds"},
     {"name": "clips", "description": "rendered clips of segments"},
     {"name": "stats", "description": "labelling and training progress"},
@@ -67,7 +68,7 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
             f"run folder {settings.run_dir} does not exist; train into it first (`dipper train --run-dir "
             f"{settings.run_dir}`) or set DIPPER_RUN_DIR to an existing run folder"
         )
-    store = Store(settings.database_url, overlap=settings.overlap)
+    store = Store(settings.database_url, overlap=settings.overlap, record_handed=settings.auth == "tokens")
     worker = ClipWorker(store, settings.clip_dir, ahead=settings.clips_ahead) if settings.render_clips else None
 
     @asynccontextmanager

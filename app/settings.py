@@ -12,6 +12,7 @@
 | ``DIPPER_CLIP_DIR`` | ``run_dir/clips`` | folder of rendered clips, ``<segment_id>.mp4`` |
 | ``DIPPER_RENDER_CLIPS`` | ``1`` | run the clip worker (``app.clip_worker``); ``0`` serves only clips already rendered |
 | ``DIPPER_CLIPS_AHEAD`` | 4 | ready pairs whose clips the worker keeps rendered ahead of the annotators |
+| ``DIPPER_AUTH`` | ``none`` | ``tokens``: ``GET /api/pairs/next``, ``POST /api/labels`` and undo need the annotator's personal token (``Authorization: Bearer``; ``dipper annotators add``); ``none``: any name labels (loopback only; ``dipper serve`` picks ``tokens`` off loopback) |
 | ``DIPPER_ALLOWED_HOSTS`` | (none) | host names the server answers to beside the loopback names, comma-separated (``app/api/security.py``; `dipper serve --host` adds its own) |
 
 When ``DIPPER_ADMIN_TOKEN`` is unset a token is generated with ``secrets.token_urlsafe`` and
@@ -35,6 +36,7 @@ DEFAULT_MAX_BODY_BYTES = 16 * 1024
 DEFAULT_CLIPS_AHEAD = 4
 _TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 MAX_LEASE_SECONDS = 24 * 3600.0
+AUTH_MODES = ("none", "tokens")
 
 
 class SettingsError(ValueError):
@@ -55,6 +57,7 @@ class Settings:
     render_clips: bool = True  # run the clip worker in the app's lifespan (tests turn it off)
     clips_ahead: int = DEFAULT_CLIPS_AHEAD
     allowed_hosts: tuple[str, ...] = ()  # Host names answered beside 127.0.0.1, localhost and ::1
+    auth: str = "none"  # tokens: an annotator labels only with their personal token (app/api/deps.py)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "run_dir", Path(self.run_dir))
@@ -73,6 +76,9 @@ class Settings:
                                 f"(none) to 1 (every pair); got {self.overlap}")
         if self.max_body_bytes <= 0:
             raise SettingsError(f"DIPPER_MAX_BODY_BYTES must be a positive number of bytes; got {self.max_body_bytes}")
+        if self.auth not in AUTH_MODES:
+            raise SettingsError(f"the annotator check (--auth, DIPPER_AUTH) must be one of {', '.join(AUTH_MODES)}; "
+                                f"got {self.auth!r}")
         if self.clips_ahead < 0:
             raise SettingsError(f"DIPPER_CLIPS_AHEAD must be 0 or more pairs; got {self.clips_ahead}")
 
@@ -104,6 +110,8 @@ class Settings:
             overrides["clip_dir"] = Path(env["DIPPER_CLIP_DIR"])
         if env.get("DIPPER_RENDER_CLIPS", "").strip():
             overrides["render_clips"] = _flag(env, "DIPPER_RENDER_CLIPS")
+        if env.get("DIPPER_AUTH", "").strip():
+            overrides["auth"] = env["DIPPER_AUTH"].strip().lower()
         overrides["clips_ahead"] = _number(env, "DIPPER_CLIPS_AHEAD", int, DEFAULT_CLIPS_AHEAD)
         hosts = tuple(h.strip() for h in env.get("DIPPER_ALLOWED_HOSTS", "").split(",") if h.strip())
         if any(c in h for h in hosts for c in "/ @"):
@@ -133,4 +141,4 @@ def _flag(env: Mapping[str, str], name: str) -> bool:
     raise SettingsError(f"{name}={env[name]!r} is not a yes/no value; use 1 or 0")
 
 
-__all__ = ["DEFAULT_LEASE_SECONDS", "DEFAULT_MAX_BODY_BYTES", "DEFAULT_UNDO_SECONDS", "Settings", "SettingsError"]
+__all__ = ["AUTH_MODES", "DEFAULT_LEASE_SECONDS", "DEFAULT_MAX_BODY_BYTES", "DEFAULT_UNDO_SECONDS", "Settings", "SettingsError"]

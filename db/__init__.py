@@ -8,6 +8,7 @@ Public surface: ``Store`` (all reads and writes, the web app's leases: ``next_pa
 from db.schemas import PREFERENCES, Segment, SharedStart, preference_probability, shared_start
 from db.store import (
     AlreadyRetractedError,
+    DuplicateAnnotatorError,
     DuplicateLabelError,
     LabelRecord,
     LabelStoreError,
@@ -25,6 +26,7 @@ from db.store import (
 __all__ = [
     "PREFERENCES",
     "AlreadyRetractedError",
+    "DuplicateAnnotatorError",
     "DuplicateLabelError",
     "LabelRecord",
     "LabelStoreError",

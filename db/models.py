@@ -1,4 +1,4 @@
-"""SQLAlchemy tables: one row per segment, pair and label."""
+"""SQLAlchemy tables: one row per segment, pair, label and annotator with a personal link."""
 
 from __future__ import annotations
 
@@ -83,6 +83,19 @@ class LabelRow(Base):
     answered_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     retracted_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)  # undone then
 
+
+
+class AnnotatorRow(Base):
+    """A person given a personal link (``dipper annotators add``, ``POST /api/annotators``). Only the
+    SHA-256 of their token is kept, so the store file gives no one a way in; with ``dipper serve
+    --auth tokens`` the API takes an annotator's labels only with their token."""
+
+    __tablename__ = "annotators"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    token_sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class DemandRow(Base):

@@ -54,10 +54,13 @@ class PairQueue:
     pair has one answer, it goes to the next other annotator who asks before any unlabelled pair,
     so those pairs get a second answer while the labels are fresh (agreement, the soft label)."""
 
-    def __init__(self, overlap: float = 0.0) -> None:
+    def __init__(self, overlap: float = 0.0, record_handed: bool = False) -> None:
         if not 0 <= overlap <= 1:
             raise ValueError(f"overlap must be a share in [0, 1]; got {overlap}")
         self.overlap = overlap
+        # annotator -> every pair id handed to them (``was_handed``), kept only when asked for: with
+        # personal tokens the names are the few the researcher made, so this grows with the labels
+        self._handed: dict[str, set[int]] | None = {} if record_handed else None
         self._second: list[int] = []  # positions of overlapped pairs with exactly one labeller, in order
         self._retired: set[int] = set()  # pair ids the trainer retired: handed to nobody new
         self._retired_upto = 0  # every position before it holds a retired pair
@@ -157,6 +160,10 @@ class PairQueue:
         """When ``pair_id`` was first shown to ``annotator`` (None if never, or since labelled)."""
         return self._shown.get((pair_id, annotator))
 
+    def was_handed(self, pair_id: int, annotator: str) -> bool:
+        """Whether ``next_pair`` handed ``pair_id`` to ``annotator`` (only with ``record_handed``)."""
+        return self._handed is not None and pair_id in self._handed.get(annotator, ())
+
     def leased(self, now: dt.datetime) -> int:
         """Pairs on someone's screen now (an unexpired lease)."""
         return sum(lease.leased_until > now for lease in self._leases.values())
@@ -203,6 +210,8 @@ class PairQueue:
         """Hand ``lease`` out; another annotator's unexpired lease on the pair (which only an undone
         pair, shown again to its annotator, can meet) stays the one that keeps the pair from others."""
         self._held[lease.annotator] = lease
+        if self._handed is not None:
+            self._handed.setdefault(lease.annotator, set()).add(lease.pair_id)
         if not self._leased_to_another(self._position[lease.pair_id], lease.annotator, now):
             self._leases[lease.pair_id] = lease
         return lease

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import hashlib
 import os
+import secrets
 import sqlite3
 import threading
 import time
@@ -24,17 +26,18 @@ from pathlib import Path
 
 from sqlalchemy import bindparam, create_engine, event, exists, func, inspect, select, update
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import sessionmaker
 from sqlalchemy.schema import CreateIndex, CreateTable
 
 from db.label_writer import LABELS, DuplicateLabelError, LabelStoreError, LabelWriter, UnknownPairError
-from db.models import Base, DemandRow, PairRow, SegmentRow, utcnow
+from db.models import AnnotatorRow, Base, DemandRow, PairRow, SegmentRow, utcnow
 from db.pair_queue import Lease, PairQueue
 from db.schemas import Segment, preference_probability
 
 DATABASE_FILE = "dipper.db"
 PAIRS = PairRow.__table__
+ANNOTATORS = AnnotatorRow.__table__
 READ_EVERY_SECONDS = 0.05  # how stale next_pair may be about pairs and labels other processes store
 WANT_EVERY_SECONDS = 1.0  # ``want_pairs`` writes the demand at most this often (a 204 per poll costs no write)
 
@@ -88,6 +91,10 @@ class NotYourLabelError(RetractionError, PermissionError):
 
 class UndoTooLateError(RetractionError):
     """The label is older than the undo window."""
+
+
+class DuplicateAnnotatorError(ValueError):
+    """An annotator of that name has a personal link already."""
 
 
 class StoreSchemaError(RuntimeError):
@@ -222,15 +229,18 @@ def _create_tables(engine: Engine, tries: int = 5) -> None:
 class Store:
     """The preference store of one run."""
 
-    def __init__(self, url: str, overlap: float = 0.0) -> None:
-        """``overlap``: the share of pairs handed to a second annotator once one answered (``PairQueue``)."""
+    def __init__(self, url: str, overlap: float = 0.0, record_handed: bool = False) -> None:
+        """``overlap``: the share of pairs handed to a second annotator once one answered (``PairQueue``);
+        ``record_handed``: remember every pair ``next_pair`` handed to each annotator (``was_handed``),
+        for a server that takes a label only for a pair it gave that annotator (``--auth tokens``)."""
         self.url = url
         self.engine = _make_engine(url)
         _upgrade_labels_table(self.engine)
         _upgrade_pairs_table(self.engine)
         _create_tables(self.engine)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
-        self._queue = PairQueue(overlap)  # this process's leases and hand-out order
+        self._queue = PairQueue(overlap, record_handed=record_handed)  # this process's leases and hand-out order
+        self._token_names: dict[str, str] = {}  # SHA-256 of a token -> its annotator, as read from the store
         self._queue_lock = threading.Lock()  # request threads and the writer thread share the queue
         self._read_at = -float("inf")  # time.monotonic() of the queue's last read of the store
         self._retired_since = dt.datetime.min.replace(tzinfo=dt.timezone.utc)  # newest retired_at read
@@ -394,6 +404,42 @@ class Store:
             self._queue.retract_label(label.pair_id, annotator)
         return dataclasses.replace(label, retracted_at=now)
 
+    def was_handed(self, pair_id: int, annotator: str) -> bool:
+        """Whether ``next_pair`` handed ``pair_id`` to ``annotator`` in this process (needs ``record_handed``)."""
+        with self._queue_lock:
+            return self._queue.was_handed(pair_id, annotator)
+
+    # -- annotators with a personal link ---------------------------------------------------------
+    def add_annotator(self, name: str, now: dt.datetime | None = None) -> str:
+        """Give ``name`` a personal token and return it: only its SHA-256 is stored, so this is the one
+        time it can be read. Raises ``DuplicateAnnotatorError`` (and changes nothing) if ``name`` has one."""
+        token = secrets.token_urlsafe(24)
+        try:
+            with self.engine.begin() as connection:
+                connection.execute(ANNOTATORS.insert().values(name=name, token_sha256=_sha256(token),
+                                                              created_at=as_utc(now) if now else utcnow()))
+        except IntegrityError:
+            raise DuplicateAnnotatorError(f"annotator {name!r} has a personal link already") from None
+        return token
+
+    def annotator_of_token(self, token: str) -> str | None:
+        """The annotator whose token this is, or None. A known token costs a dictionary lookup; an unknown
+        one a read of the store (by its unique hash), so a link made by another process works at once."""
+        digest = _sha256(token)
+        name = self._token_names.get(digest)
+        if name is None:
+            with self.engine.connect() as connection:
+                name = connection.execute(select(ANNOTATORS.c.name).where(ANNOTATORS.c.token_sha256 == digest)).scalar()
+            if name is not None:
+                self._token_names[digest] = name
+        return name
+
+    def annotators_with_links(self) -> list[tuple[str, dt.datetime]]:
+        """(name, when their link was made) of every annotator with a personal link, oldest first."""
+        with self.engine.connect() as connection:
+            rows = connection.execute(select(ANNOTATORS.c.name, ANNOTATORS.c.created_at).order_by(ANNOTATORS.c.id))
+            return [(name, as_utc(created)) for name, created in rows]
+
     def retracted_label_ids(self) -> set[int]:
         """Ids of every label that was undone (few: an index holds just them)."""
         with self.engine.connect() as connection:
@@ -555,9 +601,14 @@ class Store:
             }
 
 
+def _sha256(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
 __all__ = [
     "DATABASE_FILE",
     "AlreadyRetractedError",
+    "DuplicateAnnotatorError",
     "DuplicateLabelError",
     "LabelRecord",
     "LabelStoreError",

@@ -3,9 +3,12 @@
 // GET /api/pairs/{id} (the task, and whether both clips start alike), POST /api/labels,
 // DELETE /api/labels/{id}, GET /api/stats, /api/annotators/stats, /api/legend, the server-sent events
 // of /api/events, and /api/viewer for the 3-D view's link. `?researcher=1` also shows the trainer's figures.
+// A personal link (`?annotator=NAME&token=T`, from `dipper annotators add`) is read once: the token is
+// kept in this browser and dropped from the address, and every request for pairs and labels carries it.
 "use strict";
 
 const NAME_KEY = "dipper.annotator";
+const TOKEN_KEY = "dipper.token"; // the annotator's personal token (servers with --auth tokens)
 const SPEED_KEY = "dipper.speed";
 const HELP_KEY = "dipper.help-seen"; // the instructions open by themselves until closed once
 const RESEARCHER = new URLSearchParams(window.location.search).get("researcher") === "1";
@@ -52,7 +55,22 @@ async function apiError(response) {
   return `${response.status} ${response.statusText || "error"} from ${new URL(response.url).pathname}`;
 }
 
-// ---- annotator name -------------------------------------------------------------------------
+// ---- annotator name and token ---------------------------------------------------------------
+function takeTokenFromUrl() {
+  // Keep the link's token in this browser, out of the address bar, history and screenshots.
+  const url = new URL(window.location.href);
+  const token = (url.searchParams.get("token") || "").trim();
+  if (!url.searchParams.has("token")) return;
+  if (token) localStorage.setItem(TOKEN_KEY, token);
+  url.searchParams.delete("token");
+  history.replaceState(null, "", url);
+}
+
+function authHeaders(headers = {}) {
+  const token = localStorage.getItem(TOKEN_KEY);
+  return token ? { ...headers, Authorization: `Bearer ${token}` } : headers;
+}
+
 function setAnnotator(name) {
   state.annotator = name;
   localStorage.setItem(NAME_KEY, name);
@@ -312,7 +330,8 @@ async function fetchNext() {
   setAnswering(false);
   $("pair").setAttribute("aria-busy", "true");
   try {
-    const response = await fetch(`/api/pairs/next?annotator=${encodeURIComponent(state.annotator)}`);
+    const response = await fetch(`/api/pairs/next?annotator=${encodeURIComponent(state.annotator)}`,
+                                 { headers: authHeaders() });
     if (response.status === 204) {
       showWaiting();
     } else if (response.ok) {
@@ -320,7 +339,8 @@ async function fetchNext() {
       showPair(await response.json());
     } else {
       showError(await apiError(response));
-      if (response.status !== 422) showWaiting(); // a bad name needs the user; anything else: retry
+      if (response.status === 401) return; // no personal token: asking again would not help
+      if (response.status !== 422 && response.status !== 403) showWaiting(); // a bad name needs the user; else retry
       else askName();
     }
   } catch (err) {
@@ -339,7 +359,7 @@ async function answer(preference) {
   try {
     const response = await fetch("/api/labels", {
       method: "POST",
-      headers: { "Content-Type": "application/json" },
+      headers: authHeaders({ "Content-Type": "application/json" }),
       body: JSON.stringify({ pair_id: pair.pair_id, annotator: state.annotator, preference }),
     });
     if (response.status === 201) {
@@ -382,7 +402,8 @@ async function undo() {
   try {
     await state.loading; // a next pair being fetched would otherwise land after the undone one
     const response = await fetch(
-      `/api/labels/${last.label_id}?annotator=${encodeURIComponent(state.annotator)}`, { method: "DELETE" });
+      `/api/labels/${last.label_id}?annotator=${encodeURIComponent(state.annotator)}`,
+      { method: "DELETE", headers: authHeaders() });
     if (response.status === 204) {
       state.lastAnswer = null;
       state.sessionLabels = Math.max(0, state.sessionLabels - 1);
@@ -551,6 +572,7 @@ function start() {
   linkViewer();
   refreshStats();
   listenForEvents();
+  takeTokenFromUrl();
   const fromUrl = (new URLSearchParams(window.location.search).get("annotator") || "").trim();
   const name = fromUrl || (localStorage.getItem(NAME_KEY) || "").trim();
   if (name) setAnnotator(name);

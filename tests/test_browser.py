@@ -61,7 +61,8 @@ class LiveRun:
 
 
 @pytest.fixture
-def live_run(tmp_path) -> Iterator[LiveRun]:
+def live_run(tmp_path, request) -> Iterator[LiveRun]:
+    """The served run; ``indirect`` parametrisation with "tokens" serves it with ``--auth tokens``."""
     import uvicorn
 
     from app.main import create_app
@@ -79,7 +80,7 @@ def live_run(tmp_path) -> Iterator[LiveRun]:
     for seed, segment_id in enumerate(segment_ids):
         write_clip(clip_dir / f"{segment_id}.mp4", seed)
 
-    overrides = {"admin_token": ADMIN_TOKEN}
+    overrides = {"admin_token": ADMIN_TOKEN, "auth": getattr(request, "param", "none")}
     if "render_clips" in {field.name for field in dataclasses.fields(Settings)}:
         overrides["render_clips"] = False  # the clips above are the ones served
     app = create_app(Settings.for_run(tmp_path, **overrides))
@@ -253,6 +254,45 @@ def test_labelling_page_plays_both_clips_and_stores_the_arrow_key_answer(live_ru
             page.screenshot(path=os.environ["DIPPER_SCREENSHOT"].replace(".png", "-waiting.png"))
         assert page.is_hidden("#error")
         assert problems == []
+
+
+@pytest.mark.parametrize("live_run", ["tokens"], indirect=True)
+def test_a_personal_link_labels_and_its_token_leaves_the_address(live_run):
+    made = httpx.post(f"{live_run.url}/api/annotators", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"},
+                      json={"annotator": "grace"})
+    assert made.status_code == 201, made.text
+    token = made.json()["token"]
+    with chromium_page() as page:
+        page.goto(f"{live_run.url}/?annotator=nobody")  # no token: the API's 401 is shown, nothing stored
+        page.wait_for_function("() => document.getElementById('error').textContent.includes('personal link')",
+                               timeout=20_000)
+        assert page.locator(".answer").first.is_disabled()
+
+        page.goto(made.json()["url"])
+        wait_until_answerable(page)
+        assert "token" not in page.url and "annotator=grace" in page.url  # kept in the browser, not the address
+        assert page.evaluate("localStorage.getItem('dipper.token')") == token
+        page.keyboard.press("ArrowLeft")
+        assert wait_for_rows(live_run.db_file, 1) == [(live_run.pair_id, "grace", "left")]
+        page.wait_for_selector("#waiting", state="visible", timeout=10_000)
+
+        page.reload()  # the token stays in the browser: the page goes on asking as grace
+        page.wait_for_selector("#waiting", state="visible", timeout=20_000)
+        assert page.is_hidden("#error")
+
+
+@pytest.mark.parametrize("live_run", ["tokens"], indirect=True)
+def test_the_scripted_labeller_labels_with_its_token_over_http(live_run):
+    from app.labeller import LabellerError, label_over_http
+    from trainer.teacher import ScriptedTeacher, TeacherConfig
+
+    teacher = ScriptedTeacher(TeacherConfig(), seed=0)
+    with pytest.raises(LabellerError, match="401"):  # no token: refused before any label
+        label_over_http(live_run.url, "ivan", teacher, max_labels=1, idle_timeout=1.0)
+    token = httpx.post(f"{live_run.url}/api/annotators", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"},
+                       json={"annotator": "ivan"}).json()["token"]
+    assert label_over_http(live_run.url, "ivan", teacher, max_labels=1, idle_timeout=1.0, token=token) == 1
+    assert [row[:2] for row in label_rows(live_run.db_file)] == [(live_run.pair_id, "ivan")]
 
 
 def test_page_asks_for_a_name_and_shows_the_apis_error_for_a_missing_clip(live_run):

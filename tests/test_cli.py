@@ -131,6 +131,30 @@ def test_serve_refuses_a_busy_port_and_a_foreign_run_folder(trained_run, tmp_pat
     assert folder_digest(trained_run) == before
 
 
+
+@pytest.mark.parametrize(("auth", "env_auth", "host", "mode"), [
+    (None, "", "127.0.0.1", "none"), (None, "", "localhost", "none"), (None, "", "::1", "none"),
+    (None, "", "0.0.0.0", "tokens"), (None, "", "192.168.1.20", "tokens"), (None, "", "labels.example.org", "tokens"),
+    ("tokens", "", "127.0.0.1", "tokens"), (None, "tokens", "127.0.0.1", "tokens"), ("none", "tokens", "127.0.0.1", "none"),
+    ("none", "", "0.0.0.0", None), (None, "none", "10.0.0.5", None),
+])
+def test_serve_checks_annotator_tokens_off_loopback(auth, env_auth, host, mode):
+    from app.cli import _auth_mode
+    from trainer.config import ConfigError
+
+    if mode is None:
+        with pytest.raises(ConfigError, match="drop --auth none"):
+            _auth_mode(auth, env_auth, host)
+    else:
+        assert _auth_mode(auth, env_auth, host) == mode
+
+
+def test_serve_off_loopback_without_annotator_tokens_exits_2(tmp_path):
+    result = dipper("serve", "--run-dir", str(tmp_path / "open"), "--host", "0.0.0.0", "--port", "0", "--auth", "none")
+    assert result.returncode == 2 and "--auth none would take labels under any name" in result.stderr
+    assert "dipper annotators add" in result.stderr
+
+
 HOLD_LOCK = """
 import sys, time
 from trainer.run_lock import hold_run_dir

@@ -258,7 +258,7 @@ def test_a_store_made_before_undo_is_upgraded_in_place(tmp_path):
         indexes = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
         columns = [row[1] for row in connection.execute("PRAGMA table_info(labels)")]
         pair_rows = connection.execute("SELECT * FROM pairs").fetchall()
-    assert tables == {"segments", "pairs", "labels", "demand"}  # the old copy is gone (demand: new, empty)
+    assert tables == {"segments", "pairs", "labels", "demand", "annotators"}  # the old copy is gone (demand, annotators: new, empty)
     assert {"ix_labels_pair_id", "one_label_per_annotator", "retracted_labels", "retired_pairs"} <= indexes
     assert columns[-1] == "retracted_at"
     assert pair_rows == [(1, 1, 2, "2026-01-01 11:00:00", None)]  # the pair kept, with an empty retired_at

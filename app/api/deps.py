@@ -1,4 +1,5 @@
-"""Dependencies shared by the routers: the store, the settings, the clock and the admin-token check."""
+"""Dependencies shared by the routers: the store, the settings, the clock, the admin-token check and,
+with ``--auth tokens``, the annotator-token check."""
 
 from __future__ import annotations
 
@@ -58,3 +59,53 @@ async def require_admin(
 
 
 AdminDep = Depends(require_admin)
+
+
+_annotator_bearer = HTTPBearer(
+    auto_error=False, scheme_name="annotator token",
+    description="an annotator's personal token (`dipper annotators add`, POST /api/annotators), needed when "
+                "the server runs with --auth tokens",
+)
+
+
+async def annotator_of_request(
+    settings: SettingsDep,
+    store: StoreDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_annotator_bearer)],
+) -> str | None:
+    """With ``--auth tokens``: the annotator whose token the request carries (401 without one that the
+    store knows). With ``--auth none``: None, any name labels."""
+    if settings.auth != "tokens":
+        return None
+    if credentials is None:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            "this server takes labels only from annotators with a personal link: open the link the researcher "
+            "gave you (it carries your token), or send 'Authorization: Bearer <your token>'; the researcher "
+            "makes one with `dipper annotators add NAME --run-dir DIR` or POST /api/annotators",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    name = store.annotator_of_token(credentials.credentials)
+    if name is None:
+        admin = secrets.compare_digest(credentials.credentials.encode(), settings.admin_token.encode())
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            ("that is the admin token; annotators label with their own token: make one with POST /api/annotators"
+             if admin else "this token belongs to no annotator of this run; use the personal link the researcher "
+             "gave you, or ask for a new one (`dipper annotators add NAME --run-dir DIR`)"),
+            headers={"WWW-Authenticate": 'Bearer error="invalid_token"'},
+        )
+    return name
+
+
+AnnotatorTokenDep = Annotated[str | None, Depends(annotator_of_request)]
+
+
+def check_named(authenticated: str | None, named: str) -> None:
+    """403 when the request's token is another annotator's than the name it gives (``--auth tokens``)."""
+    if authenticated is not None and authenticated != named:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"your token is {authenticated!r}'s, but the request names {named!r}: label under your own name "
+            f"(annotator={authenticated!r}), or use {named!r}'s own link",
+        )

@@ -194,6 +194,19 @@ class TimelineOut(BaseModel):
     eta_minutes: float | None = Field(description="labels_left at labels_per_minute; null while no label comes")
 
 
+class AnnotatorIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"annotator": "alice"}]})
+
+    annotator: AnnotatorName = Field(description="the name the person's labels are stored under")
+
+
+class AnnotatorLinkOut(BaseModel):
+    annotator: str
+    token: str = Field(description="the personal token (shown this once: the store keeps only its SHA-256); "
+                                   "send it as 'Authorization: Bearer <token>'")
+    url: str = Field(description="the labelling page with the name and token in it: give this link to the person")
+
+
 class AnnotatorStatsOut(BaseModel):
     annotator: str
     labels: int = Field(description="labels this annotator has given, all sessions")

@@ -4,7 +4,8 @@ answer, so a researcher can judge a pair while orbiting it.
 The panel speaks to the web app's own REST API over loopback (``GET /api/pairs/next``, ``POST
 /api/viewer/pairs/{id}`` to show the pair, ``POST /api/labels``, ``DELETE /api/labels/{id}``): the
 same lease, the same 201/404/409/422 rules and messages, the same store as the labelling page, and
-no second copy of them here. Every answer goes under the name typed in the panel.
+no second copy of them here. Every answer goes under the name typed in the panel (on a server with
+``--auth tokens``, with the personal token typed beside it).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ TIMEOUT_S = 60.0  # longer than POST /api/labels waits for the store (45 s)
 class LabellingPanel:
     """The "Label in 3-D" folder of a ``ResearchView``'s GUI, for the API at ``api_url``."""
 
-    def __init__(self, view: "ResearchView", api_url: str) -> None:
+    def __init__(self, view: "ResearchView", api_url: str, tokens: bool = False) -> None:
         self.view = view
         self.client = httpx.Client(base_url=api_url.rstrip("/"), timeout=TIMEOUT_S)
         self.lock = threading.Lock()  # one request at a time from the panel
@@ -34,6 +35,8 @@ class LabellingPanel:
         gui = view.server.gui
         with gui.add_folder("Label in 3-D"):
             self.name = gui.add_text("Your name", initial_value="", hint="the name your labels are stored under")
+            self.token = (gui.add_text("Your token", initial_value="", hint="the token of your personal link "
+                                       "(this server takes labels only with one)") if tokens else None)
             self.next_button = gui.add_button("Next pair to label", icon=viser.Icon.PLAYER_TRACK_NEXT)
             self.answers = {preference: gui.add_button(text, disabled=True) for preference, text in ANSWERS}
             self.undo_button = gui.add_button("Undo last answer", icon=viser.Icon.ARROW_BACK_UP, disabled=True)
@@ -67,6 +70,11 @@ class LabellingPanel:
             self.status.content = "Type **your name** first: your labels are stored under it."
         return name or None
 
+    def _auth(self) -> dict[str, str]:
+        """The Authorization header of the token typed in the panel (none without one)."""
+        token = self.token.value.strip() if self.token is not None else ""
+        return {"Authorization": f"Bearer {token}"} if token else {}
+
     def _show(self, pair_id: int) -> bool:
         response = self.client.post(f"/api/viewer/pairs/{pair_id}")
         if response.status_code != 200:
@@ -78,7 +86,7 @@ class LabellingPanel:
         annotator = self._annotator()
         if annotator is None:
             return
-        response = self.client.get("/api/pairs/next", params={"annotator": annotator})
+        response = self.client.get("/api/pairs/next", params={"annotator": annotator}, headers=self._auth())
         if response.status_code == 204:
             self.status.content = "No pair is waiting for you now; ask again in a moment."
             return
@@ -94,7 +102,7 @@ class LabellingPanel:
         if annotator is None or pair_id is None:
             return
         response = self.client.post("/api/labels", json={"pair_id": pair_id, "annotator": annotator,
-                                                         "preference": preference})
+                                                         "preference": preference}, headers=self._auth())
         if response.status_code != 201:
             self.status.content = _detail(response)
             return
@@ -108,7 +116,8 @@ class LabellingPanel:
         if self.last is None:
             return
         label_id, pair_id, annotator = self.last
-        response = self.client.delete(f"/api/labels/{label_id}", params={"annotator": annotator})
+        response = self.client.delete(f"/api/labels/{label_id}", params={"annotator": annotator},
+                                      headers=self._auth())
         if response.status_code != 204:
             self.status.content = _detail(response)
             return

@@ -317,10 +317,11 @@ class ResearchView:
         def _(_event) -> None:
             self.follow.value = True  # its on_update shows the latest live rollout
 
-    def enable_labelling(self, api_url: str) -> None:
+    def enable_labelling(self, api_url: str, tokens: bool = False) -> None:
         """Add the "Label in 3-D" panel: answers given in it go through the web app at ``api_url``
-        (``app.viewer.labelling``), as the labelling page's do."""
-        self.labelling = LabellingPanel(self, api_url)
+        (``app.viewer.labelling``), as the labelling page's do; with ``tokens`` (``--auth tokens``) it
+        asks for the annotator's personal token too."""
+        self.labelling = LabellingPanel(self, api_url, tokens=tokens)
         self.labelling.pair_shown(self.pair_id)
 
     def _plot(self, title: str, stroke: str) -> viser.GuiUplotHandle:

@@ -1,17 +1,58 @@
-"""GET /api/annotators (admin token): every annotator's labels and their quality;
+"""POST /api/annotators (admin token): a personal link for a new annotator;
+GET /api/annotators (admin token): every annotator's labels and their quality;
 GET /api/annotators/timeline (admin token): labels against pairs over time, and the budget's ETA;
 GET /api/annotators/stats?annotator=NAME: how many labels one annotator has given."""
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, status
+from urllib.parse import urlencode
+
+from fastapi import APIRouter, HTTPException, Query, Request, status
 
 from app.api.deps import AdminDep, NowDep, SettingsDep, StoreDep
-from app.api.schemas import AnnotatorName, AnnotatorQualityOut, AnnotatorStatsOut, ErrorOut, TimelineOut
+from app.api.schemas import (
+    AnnotatorIn,
+    AnnotatorLinkOut,
+    AnnotatorName,
+    AnnotatorQualityOut,
+    AnnotatorStatsOut,
+    ErrorOut,
+    TimelineOut,
+)
+from db import DuplicateAnnotatorError
 from app.quality import annotator_quality, timeline
 from trainer.status import read_status
 
 router = APIRouter(prefix="/api/annotators", tags=["stats"])
+
+
+def personal_link(base_url: str, annotator: str, token: str) -> str:
+    """The labelling page at ``base_url`` for ``annotator``: the page keeps the token and drops it from the address."""
+    return f"{base_url.rstrip('/')}/?{urlencode({'annotator': annotator, 'token': token})}"
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    summary="A personal link for a new annotator (admin token)",
+    tags=["annotators"],
+    dependencies=[AdminDep],
+    responses={status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "missing or wrong admin token"},
+               status.HTTP_409_CONFLICT: {"model": ErrorOut, "description": "that name has a link already"},
+               status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"}},
+)
+def add_annotator(body: AnnotatorIn, store: StoreDep, request: Request) -> AnnotatorLinkOut:
+    """Make `annotator` a personal token and the page's link with it. With `dipper serve --auth
+    tokens` (the default off loopback) only such a token labels under that name. The token is shown
+    this once; a name has one link (409 for a second). Needs `Authorization: Bearer <admin token>`."""
+    try:
+        token = store.add_annotator(body.annotator)
+    except DuplicateAnnotatorError:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"{body.annotator!r} has a personal link already (its token is shown only when it is "
+                            "made); give the person that link, or make one under another name") from None
+    return AnnotatorLinkOut(annotator=body.annotator, token=token,
+                            url=personal_link(str(request.base_url), body.annotator, token))
 
 
 @router.get(

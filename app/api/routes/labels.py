@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import AdminDep, NowDep, SettingsDep, StoreDep
+from app.api.deps import AdminDep, AnnotatorTokenDep, NowDep, SettingsDep, StoreDep, check_named
 from app.api.schemas import MAX_ID, AnnotatorName, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
 from db import (
     AlreadyRetractedError,
@@ -36,21 +36,36 @@ SQLite waits for its lock (``db.store.SQLITE_TIMEOUT_S``), so the store's own er
     summary="Store one answer",
     responses={
         status.HTTP_400_BAD_REQUEST: {"model": ErrorOut, "description": "the body is not JSON"},
+        status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "--auth tokens: no or unknown annotator token"},
+        status.HTTP_403_FORBIDDEN: {"model": ErrorOut, "description": "--auth tokens: the token is another annotator's"},
         status.HTTP_404_NOT_FOUND: {"model": ErrorOut, "description": "unknown pair_id"},
-        status.HTTP_409_CONFLICT: {"model": ErrorOut, "description": "this annotator already labelled this pair"},
+        status.HTTP_409_CONFLICT: {"model": ErrorOut, "description": "this annotator already labelled this pair, or "
+                                   "(--auth tokens) the pair was not handed to them"},
         status.HTTP_413_CONTENT_TOO_LARGE: {"model": ErrorOut, "description": "body over the size limit"},
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing, empty or unknown fields"},
         status.HTTP_503_SERVICE_UNAVAILABLE: {"model": ErrorOut, "description": "the store failed: nothing stored, retry"},
     },
 )
-async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCreated:
+async def create_label(body: LabelIn, store: StoreDep, now: NowDep, authenticated: AnnotatorTokenDep) -> LabelCreated:
     """One annotator's answer for one pair: `left` (segment 1 better), `right`, `equal` or `skip`.
 
     `shown_at` is taken from the lease `GET /api/pairs/next` gave this annotator (null if the pair
     was never handed to them); `answered_at` is now. An annotator answers a pair once: a second
     answer is refused with 409 and the first one stays. The 201 comes once the label is committed
-    (on disk): the store's writer thread commits every label waiting in one transaction.
+    (on disk): the store's writer thread commits every label waiting in one transaction. With
+    `dipper serve --auth tokens` it needs the annotator's token, and takes a label only for a pair
+    `GET /api/pairs/next` handed to that annotator (409 otherwise).
     """
+    check_named(authenticated, body.annotator)
+    if authenticated is not None and not store.was_handed(body.pair_id, body.annotator):
+        if store.pair(body.pair_id) is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND,
+                                f"pair {body.pair_id} does not exist; use a pair_id from GET /api/pairs/next")
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"pair {body.pair_id} was not handed to {body.annotator!r} (by this server since it started), so the "
+            "label is not taken: label the pairs GET /api/pairs/next gives you",
+        )
     try:
         stored = store.submit_label(body.pair_id, body.annotator, body.preference, answered_at=now)
         return LabelCreated(label_id=await asyncio.wait_for(asyncio.wrap_future(stored), LABEL_TIMEOUT_SECONDS))
@@ -85,7 +100,9 @@ async def create_label(body: LabelIn, store: StoreDep, now: NowDep) -> LabelCrea
     summary="Undo one's own answer",
     response_class=Response,
     responses={
-        status.HTTP_403_FORBIDDEN: {"model": ErrorOut, "description": "another annotator gave this label"},
+        status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "--auth tokens: no or unknown annotator token"},
+        status.HTTP_403_FORBIDDEN: {"model": ErrorOut, "description": "another annotator gave this label, or "
+                                    "(--auth tokens) the token is another annotator's"},
         status.HTTP_404_NOT_FOUND: {"model": ErrorOut, "description": "no such label, or it was undone already"},
         status.HTTP_409_CONFLICT: {"model": ErrorOut, "description": "the label is older than the undo window"},
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"},
@@ -97,13 +114,15 @@ def undo_label(
     now: NowDep,
     label_id: Annotated[int, Path(ge=1, le=MAX_ID, description="the label_id POST /api/labels answered")],
     annotator: Annotated[AnnotatorName, Query(description="who gave the label; only they may undo it")],
+    authenticated: AnnotatorTokenDep,
 ) -> Response:
     """Undo a label its annotator gave at most `undo_seconds` ago (`dipper serve --undo-seconds`,
     default 600). Nothing is deleted: the store keeps the label with its `retracted_at`. It leaves
     the export (unless `?include_retracted=true`), the counts and, at its next poll (within 2 s),
     the trainer's DPO data. The annotator may answer the pair again: `GET /api/pairs/next` gives
-    them that pair next.
+    them that pair next. With `dipper serve --auth tokens` it needs the annotator's token.
     """
+    check_named(authenticated, annotator)
     try:
         store.retract_label(label_id, annotator, now=now, within_seconds=settings.undo_seconds)
     except UnknownLabelError:

@@ -5,7 +5,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, BackgroundTasks, HTTPException, Path, Query, Response, status
 
-from app.api.deps import NowDep, SettingsDep, StoreDep
+from app.api.deps import AnnotatorTokenDep, NowDep, SettingsDep, StoreDep, check_named
 from app.api.schemas import MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
 from db import shared_start
 
@@ -23,6 +23,8 @@ def clip_ref(segment_id: int) -> ClipRef:
     responses={
         status.HTTP_204_NO_CONTENT: {"description": "no pair is ready for this annotator now; ask again later "
                                      "(the trainer is told, and with random pairing forms pairs at once)"},
+        status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "--auth tokens: no or unknown annotator token"},
+        status.HTTP_403_FORBIDDEN: {"model": ErrorOut, "description": "--auth tokens: the token is another annotator's"},
         status.HTTP_422_UNPROCESSABLE_CONTENT: {"model": ErrorOut, "description": "missing or bad annotator"},
     },
 )
@@ -32,6 +34,7 @@ async def next_pair(
     now: NowDep,
     annotator: Annotated[AnnotatorName, Query(description="who will label; 1 to 128 characters")],
     background: BackgroundTasks,
+    authenticated: AnnotatorTokenDep,
 ) -> NextPairOut | Response:
     """The pair this annotator should label next, leased to them for `lease_seconds` (default 60).
 
@@ -42,7 +45,9 @@ async def next_pair(
     accident. Answer with `POST /api/labels`; the label's `shown_at` is this first showing. A 204
     is recorded (after the answer, at most once a second) for the trainer: with random pairing it
     forms a feedback round at its next label poll instead of waiting for `--feedback-every` episodes.
+    With `dipper serve --auth tokens` it needs `Authorization: Bearer <the annotator's token>`.
     """
+    check_named(authenticated, annotator)
     # On the event loop, not the thread pool: leases are in memory and the store only reads the
     # few pairs and labels added since the last call (db/pair_queue.py), far less than a thread hop.
     lease = store.next_pair(annotator, now=now, lease_seconds=settings.lease_seconds)
