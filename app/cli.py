@@ -269,6 +269,9 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
                                        allowed_hosts=settings.allowed_hosts + _host_names(host))
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None
+    from db import Store
+
+    Store(settings.database_url).close()  # upgrade an older store (or refuse a newer one: exit 2) before any process uses it
     spawn = multiprocessing.get_context("spawn")
     rollout_queue = spawn.Queue(maxsize=ROLLOUT_QUEUE_SIZE)
     trainer = TrainerSupervisor(lambda: spawn.Process(target=_train_in_background, args=(config, rollout_queue),
@@ -540,9 +543,11 @@ def main(argv: list[str] | None = None) -> None:
         "sweep": sweep,
         "plot": plot,
     }
+    from db.migrate import StoreSchemaError
+
     try:
         tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="dipper")
-    except ConfigError as exc:
+    except (ConfigError, StoreSchemaError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(EXIT_USAGE) from None
 

@@ -24,14 +24,14 @@ from collections.abc import Iterable, Sequence
 from concurrent.futures import Future
 from pathlib import Path
 
-from sqlalchemy import bindparam, create_engine, event, exists, func, inspect, select, update
+from sqlalchemy import bindparam, create_engine, event, exists, func, select, update
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import sessionmaker
-from sqlalchemy.schema import CreateIndex, CreateTable
 
 from db.label_writer import LABELS, DuplicateLabelError, LabelStoreError, LabelWriter, UnknownPairError
-from db.models import AnnotatorRow, Base, DemandRow, PairRow, SegmentRow, utcnow
+from db.migrate import StoreSchemaError, upgrade
+from db.models import AnnotatorRow, DemandRow, PairRow, SegmentRow, utcnow
 from db.pair_queue import Lease, PairQueue
 from db.schemas import Segment, preference_probability
 
@@ -97,10 +97,6 @@ class DuplicateAnnotatorError(ValueError):
     """An annotator of that name has a personal link already."""
 
 
-class StoreSchemaError(RuntimeError):
-    """The store was made by an older dipper and cannot be upgraded here; the message says how."""
-
-
 def as_utc(moment: dt.datetime) -> dt.datetime:
     """``moment`` as an aware UTC datetime; a naive one (as SQLite returns them) is taken to be UTC."""
     if moment.tzinfo is None:
@@ -145,87 +141,6 @@ def _make_engine(url: str) -> Engine:
     return engine
 
 
-def _upgrade_labels_table(engine: Engine) -> None:
-    """Give a labels table made before undo its ``retracted_at`` column.
-
-    Such a table has a table-level UNIQUE (pair_id, annotator), which would forbid answering an
-    undone pair again, and SQLite cannot drop a constraint: the table is rebuilt in one IMMEDIATE
-    transaction (SQLite's documented procedure: new table, copy, drop, rename; ids and times kept),
-    so two processes opening an old store at once upgrade it once. Other databases are refused
-    with the SQL that upgrades them.
-    """
-    with engine.connect() as connection:
-        tables = inspect(connection)
-        if not tables.has_table("labels") or "retracted_at" in {c["name"] for c in tables.get_columns("labels")}:
-            return
-    if engine.dialect.name != "sqlite":
-        raise StoreSchemaError(
-            f"the labels table of {engine.url.render_as_string(hide_password=True)} was made before undo (it has no "
-            "retracted_at column); upgrade it with `ALTER TABLE labels ADD COLUMN retracted_at TIMESTAMP WITH TIME "
-            "ZONE`, drop the constraint one_label_per_annotator and `CREATE UNIQUE INDEX one_label_per_annotator ON "
-            "labels (pair_id, annotator) WHERE retracted_at IS NULL`, or point DIPPER_DATABASE_URL at a new database"
-        )
-    columns = ", ".join(column.name for column in LABELS.columns if column.name != "retracted_at")
-    raw = engine.raw_connection()
-    try:
-        sqlite = raw.driver_connection
-        isolation_level, sqlite.isolation_level = sqlite.isolation_level, None  # only the BEGIN below
-        cursor = sqlite.cursor()
-        cursor.execute("BEGIN IMMEDIATE")
-        try:
-            if "retracted_at" not in {row[1] for row in cursor.execute("PRAGMA table_info(labels)")}:
-                cursor.execute("ALTER TABLE labels RENAME TO labels_before_undo")
-                for (index,) in cursor.execute("SELECT name FROM sqlite_master WHERE type = 'index' AND "
-                                               "tbl_name = 'labels_before_undo' AND sql IS NOT NULL").fetchall():
-                    cursor.execute(f'DROP INDEX "{index}"')
-                cursor.execute(str(CreateTable(LABELS).compile(engine)))
-                for index in LABELS.indexes:
-                    cursor.execute(str(CreateIndex(index).compile(engine)))
-                cursor.execute(f"INSERT INTO labels ({columns}) SELECT {columns} FROM labels_before_undo ORDER BY id")
-                cursor.execute("DROP TABLE labels_before_undo")
-            cursor.execute("COMMIT")
-        except BaseException:
-            cursor.execute("ROLLBACK")
-            raise
-        finally:
-            sqlite.isolation_level = isolation_level  # as the pool's other users expect it
-    finally:
-        raw.close()
-
-
-def _upgrade_pairs_table(engine: Engine) -> None:
-    """Give a pairs table made before ``--max-pairs-waiting`` its ``retired_at`` column (and index).
-    Adding a nullable column keeps every row; two processes doing it at once: the second's
-    "duplicate column" is the first's success."""
-    with engine.connect() as connection:
-        tables = inspect(connection)
-        if not tables.has_table("pairs") or "retired_at" in {c["name"] for c in tables.get_columns("pairs")}:
-            return
-    column = "DATETIME" if engine.dialect.name == "sqlite" else "TIMESTAMP WITH TIME ZONE"
-    try:
-        with engine.begin() as connection:
-            connection.exec_driver_sql(f"ALTER TABLE pairs ADD COLUMN retired_at {column}")
-    except OperationalError as exc:
-        if "duplicate column" not in str(exc):
-            raise
-    for index in PAIRS.indexes:
-        index.create(engine, checkfirst=True)
-
-
-def _create_tables(engine: Engine, tries: int = 5) -> None:
-    """``create_all``, safe when another process (``dipper serve``'s trainer child and server) makes
-    the same new store at the same moment: SQLite may then refuse a CREATE with "already exists"
-    after both checked; the next try sees the table and skips it."""
-    for attempt in range(tries):
-        try:
-            Base.metadata.create_all(engine)
-            return
-        except OperationalError as exc:
-            if "already exists" not in str(exc) or attempt == tries - 1:
-                raise
-            time.sleep(0.05 * (attempt + 1))
-
-
 class Store:
     """The preference store of one run."""
 
@@ -235,9 +150,7 @@ class Store:
         for a server that takes a label only for a pair it gave that annotator (``--auth tokens``)."""
         self.url = url
         self.engine = _make_engine(url)
-        _upgrade_labels_table(self.engine)
-        _upgrade_pairs_table(self.engine)
-        _create_tables(self.engine)
+        upgrade(self.engine)  # new: the tables; older: a backup copy, then Alembic's revisions (db/migrate.py)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._queue = PairQueue(overlap, record_handed=record_handed)  # this process's leases and hand-out order
         self._token_names: dict[str, str] = {}  # SHA-256 of a token -> its annotator, as read from the store

@@ -39,7 +39,7 @@ def test_a_wheel_carries_the_page_and_serves_it(tmp_path):
         names = set(archive.namelist())
         archive.extractall(tmp_path / "site")
     assert {"frontend/index.html", "frontend/app.js", "frontend/style.css", "frontend/admin.html", "frontend/admin.js",
-            "app/frontend.py"} <= names
+            "app/frontend.py", "db/migrations/env.py", "db/migrations/versions/0001_first_store.py"} <= names
     (tmp_path / "run").mkdir()
     served = subprocess.run([sys.executable, "-c", SERVE_FROM_WHEEL, str(tmp_path / "run")], capture_output=True,
                             text=True, timeout=300, cwd=tmp_path,

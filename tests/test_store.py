@@ -258,10 +258,14 @@ def test_a_store_made_before_undo_is_upgraded_in_place(tmp_path):
         indexes = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'index'")}
         columns = [row[1] for row in connection.execute("PRAGMA table_info(labels)")]
         pair_rows = connection.execute("SELECT * FROM pairs").fetchall()
-    assert tables == {"segments", "pairs", "labels", "demand", "annotators"}  # the old copy is gone (demand, annotators: new, empty)
+    # the old copy is gone; demand and annotators: new, empty; alembic_version: the schema's revision now
+    assert tables == {"segments", "pairs", "labels", "demand", "annotators", "alembic_version"}
     assert {"ix_labels_pair_id", "one_label_per_annotator", "retracted_labels", "retired_pairs"} <= indexes
     assert columns[-1] == "retracted_at"
     assert pair_rows == [(1, 1, 2, "2026-01-01 11:00:00", None)]  # the pair kept, with an empty retired_at
+    with closing(sqlite3.connect(tmp_path / "dipper.db.before-0001.bak")) as backup:  # the store as it was
+        assert backup.execute("SELECT id, annotator FROM labels ORDER BY id").fetchall() == [(4, "ann"), (9, "bob")]
+        assert "retracted_at" not in [row[1] for row in backup.execute("PRAGMA table_info(labels)")]
     undone = store.retract_label(4, "ann", now=records[0].answered_at)
     assert undone.retracted_at == records[0].answered_at
     again = store.add_label(1, "ann", "right")
@@ -276,6 +280,56 @@ def test_a_store_made_before_undo_is_upgraded_in_place(tmp_path):
     reopened = Store.for_run(tmp_path)  # a store the current code made opens as it is
     assert [r.id for r in reopened.label_records()] == [9, 10]
     reopened.close()
+
+
+def schema_differences(url: str) -> list:
+    """What Alembic's autogenerate would change to make the store at ``url`` match ``db/models.py``."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+    from sqlalchemy import create_engine
+
+    from db.models import Base
+
+    engine = create_engine(url)
+    try:
+        with engine.connect() as connection:
+            return compare_metadata(MigrationContext.configure(connection), Base.metadata)
+    finally:
+        engine.dispose()
+
+
+def test_every_revision_ends_at_the_models_schema_and_a_new_file_is_private(tmp_path):
+    """A store upgraded from the first revision and a new one both have exactly the models' tables,
+    columns, indexes and constraints, and are stamped with the newest revision."""
+    from db.migrate import head_revision
+
+    old, new = tmp_path / "old", tmp_path / "new"
+    old.mkdir()
+    with closing(sqlite3.connect(old / "dipper.db")) as connection, connection:
+        connection.executescript(OLD_SCHEMA)
+    for folder in (old, new):
+        Store.for_run(folder).close()
+        url = f"sqlite:///{folder / 'dipper.db'}"
+        assert schema_differences(url) == []
+        with closing(sqlite3.connect(folder / "dipper.db")) as connection:
+            assert connection.execute("SELECT version_num FROM alembic_version").fetchall() == [(head_revision(),)]
+    assert (new / "dipper.db").stat().st_mode & 0o777 == 0o600
+    assert not list(new.glob("*.bak"))  # nothing to back up in a new store
+
+
+def test_a_store_from_a_newer_dipper_is_refused_and_left_as_it_is(tmp_path):
+    from db import StoreSchemaError
+
+    Store.for_run(tmp_path).close()
+    with closing(sqlite3.connect(tmp_path / "dipper.db")) as connection, connection:
+        connection.execute("UPDATE alembic_version SET version_num = '9999'")
+    before = (tmp_path / "dipper.db").read_bytes()
+    with pytest.raises(StoreSchemaError, match="made by a newer dipper"):
+        Store.for_run(tmp_path)
+    assert (tmp_path / "dipper.db").read_bytes() == before
+    result = subprocess.run([sys.executable, "-m", "app.cli", "export", "--run-dir", str(tmp_path)],
+                            capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    assert result.returncode == 2 and "newer than this dipper knows" in result.stderr and "Traceback" not in result.stderr
 
 
 def test_retract_label_refuses_and_changes_nothing(tmp_path):
