@@ -15,6 +15,12 @@ from trainer.config import ConfigError, TrainConfig, task_defaults
 from trainer.teacher import TeacherConfig
 
 EXIT_USAGE = 2
+SERVER_LIMITS = {
+    "limit_concurrency": 256,  # connections and tasks at once; uvicorn answers 503 above it
+    "timeout_keep_alive": 5,  # seconds an idle keep-alive connection is kept
+    "h11_max_incomplete_event_size": 32 * 1024,  # request head cap of the h11 parser (OriginGuard caps it for httptools)
+}
+"""uvicorn's limits under `dipper serve`: a flood of connections cannot exhaust the process."""
 
 
 def train(config: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()) -> None:
@@ -296,7 +302,7 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
     app.state.trainer_health = trainer.health  # /api/health: degraded while the trainer is down
     try:
         # one worker process: the leases live in its memory (db/pair_queue.py); no access log per request
-        uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False)
+        uvicorn.run(app, host=host, port=port, log_level="warning", access_log=False, **SERVER_LIMITS)
     finally:
         trainer.stop()
         if view is not None:

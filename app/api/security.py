@@ -13,6 +13,11 @@ a request) refuses both before the app runs:
   cross-site ``fetch``, and ``GET /api/pairs/next`` takes a lease, so reads count too. Requests
   without ``Origin`` (scripts, ``curl``, same-origin navigations) pass.
 
+A request whose headers hold more than ``MAX_HEADER_BYTES`` gets 431 before anything else.
+
+Behind a TLS reverse proxy on this machine, uvicorn takes the scheme from the proxy's
+``X-Forwarded-Proto`` (it trusts 127.0.0.1 for it), so the page's ``https://`` Origin matches.
+
 Every response carries ``X-Content-Type-Options: nosniff``, ``X-Frame-Options: DENY`` and
 ``Referrer-Policy: same-origin``; every response but the API docs (whose page loads Swagger UI with
 inline script) carries a ``Content-Security-Policy`` that allows this server's own scripts, styles,
@@ -35,6 +40,9 @@ CONTENT_SECURITY_POLICY = (
     "form-action 'self'; frame-ancestors 'none'"
 )
 DOCS_PATHS = ("/docs", "/redoc")  # FastAPI's docs pages: inline script, so no CSP there
+MAX_HEADER_BYTES = 32 * 1024
+"""Largest request head (names and values of all headers) answered; 431 above it. The page sends
+well under 2 KiB; uvicorn's fast parser (httptools) has no cap of its own."""
 COMMON_HEADERS = [(b"x-content-type-options", b"nosniff"), (b"x-frame-options", b"DENY"),
                   (b"referrer-policy", b"same-origin")]
 
@@ -59,11 +67,18 @@ class OriginGuard:
             await self.app(scope, receive, send)
             return
         host = origin = None
+        size = 0
         for name, value in scope["headers"]:
+            size += len(name) + len(value)
             if name == b"host":
                 host = value.decode("latin-1")
             elif name == b"origin":
                 origin = value.decode("latin-1")
+        if size > MAX_HEADER_BYTES:
+            await refuse(send, status.HTTP_431_REQUEST_HEADER_FIELDS_TOO_LARGE,
+                         f"the request's headers hold {size} bytes, over this server's {MAX_HEADER_BYTES}; send "
+                         "only the headers the API needs (Authorization, Content-Type)")
+            return
         if host is None or host_name(host) not in self.allowed:
             await refuse(send, status.HTTP_400_BAD_REQUEST,
                          f"this server does not answer to the host name {host!r}; open it as http://127.0.0.1:<port>/ "
@@ -90,4 +105,4 @@ class OriginGuard:
         await self.app(scope, receive, send_with_headers)
 
 
-__all__ = ["CONTENT_SECURITY_POLICY", "LOOPBACK_HOSTS", "OriginGuard", "host_name"]
+__all__ = ["CONTENT_SECURITY_POLICY", "LOOPBACK_HOSTS", "MAX_HEADER_BYTES", "OriginGuard", "host_name"]

@@ -64,6 +64,17 @@ def test_allowed_hosts_come_from_the_environment(tmp_path):
         Settings.from_env(tmp_path, {"DIPPER_ALLOWED_HOSTS": "http://labels.example.org/"})
 
 
+def test_an_oversized_request_head_is_refused_and_nothing_is_stored(client, seed, store):
+    from app.api.security import MAX_HEADER_BYTES
+
+    _, (pair_id,) = seed(1)
+    body = {"pair_id": pair_id, "annotator": "ann", "preference": "left"}
+    big = client.post("/api/labels", json=body, headers={"X-Padding": "a" * MAX_HEADER_BYTES})
+    assert big.status_code == 431 and "over this server's" in big.json()["detail"]
+    assert store.label_records() == []
+    assert client.post("/api/labels", json=body, headers={"X-Padding": "a" * 1000}).status_code == 201
+
+
 def test_security_headers(client):
     page = client.get("/")
     assert page.status_code == 200
