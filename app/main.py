@@ -106,7 +106,25 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
     for module in (health, pairs, labels, segments, clips, stats, annotators, legend, events, viewer):
         app.include_router(module.router)
     mount_frontend(app)  # the labelling page at / and /static/
+    if settings.auth != "tokens":
+        _annotator_token_optional(app)
     return app
+
+
+def _annotator_token_optional(app: FastAPI) -> None:
+    """Without ``--auth tokens`` the annotator token is not needed: say so in /openapi.json (an empty
+    requirement beside it, OpenAPI's "optional"), so the schema tells clients what the server does."""
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = FastAPI.openapi(app)
+            for operations in schema["paths"].values():
+                for operation in operations.values():
+                    if operation.get("security") == [{"annotator token": []}]:
+                        operation["security"] = [{}, {"annotator token": []}]
+        return app.openapi_schema
+
+    app.openapi = openapi
 
 
 def app_from_env() -> FastAPI:

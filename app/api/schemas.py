@@ -12,6 +12,7 @@ from db import PREFERENCES
 
 MAX_ID = 2**63 - 1  # largest id SQLite (and BIGINT) can hold; larger ones would overflow the driver
 ANNOTATOR_MAX_LENGTH = 128  # the labels table's annotator column
+ANNOTATOR_PATTERN = r"^[^\x00-\x1f\x7f-\x9f]*$"  # no C0 controls, DEL or C1 controls
 
 INVISIBLE_CATEGORIES = ("Cf", "Co", "Cs")  # format (zero-width, bidi overrides), private use, surrogates
 
@@ -34,7 +35,7 @@ AnnotatorName = Annotated[
     BeforeValidator(_nfkc),
     # C0 controls, DEL and C1 controls
     StringConstraints(min_length=1, max_length=ANNOTATOR_MAX_LENGTH,
-                      pattern=r"^[^\x00-\x1f\x7f-\x9f]*$"),
+                      pattern=ANNOTATOR_PATTERN),
     AfterValidator(_visible),
 ]
 RowId = Annotated[int, Field(strict=True, ge=1, le=MAX_ID)]

@@ -11,6 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, status
 
 from app.api.deps import AdminDep, NowDep, SettingsDep, StoreDep
 from app.api.schemas import (
+    ANNOTATOR_PATTERN,
     AnnotatorIn,
     AnnotatorLinkOut,
     AnnotatorName,
@@ -98,7 +99,8 @@ def annotators_timeline(
 )
 def annotator_stats(
     store: StoreDep,
-    annotator: Annotated[AnnotatorName, Query(description="the annotator's name, as in GET /api/pairs/next")],
+    annotator: Annotated[AnnotatorName, Query(description="the annotator's name, as in GET /api/pairs/next",
+                                               pattern=ANNOTATOR_PATTERN)],
 ) -> AnnotatorStatsOut:
     """Labels stored for this annotator, over every session (0 for a name never seen)."""
     return AnnotatorStatsOut(annotator=annotator, labels=store.label_count(annotator))

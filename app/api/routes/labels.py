@@ -9,7 +9,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.responses import StreamingResponse
 
 from app.api.deps import AdminDep, AnnotatorTokenDep, NowDep, SettingsDep, StoreDep, check_named
-from app.api.schemas import MAX_ID, AnnotatorName, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
+from app.api.schemas import ANNOTATOR_PATTERN, MAX_ID, AnnotatorName, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
 from db import (
     AlreadyRetractedError,
     DuplicateLabelError,
@@ -113,7 +113,8 @@ def undo_label(
     settings: SettingsDep,
     now: NowDep,
     label_id: Annotated[int, Path(ge=1, le=MAX_ID, description="the label_id POST /api/labels answered")],
-    annotator: Annotated[AnnotatorName, Query(description="who gave the label; only they may undo it")],
+    annotator: Annotated[AnnotatorName, Query(description="who gave the label; only they may undo it",
+                                               pattern=ANNOTATOR_PATTERN)],
     authenticated: AnnotatorTokenDep,
 ) -> Response:
     """Undo a label its annotator gave at most `undo_seconds` ago (`dipper serve --undo-seconds`,

@@ -6,7 +6,7 @@ from typing import Annotated
 from fastapi import APIRouter, BackgroundTasks, HTTPException, Path, Query, Response, status
 
 from app.api.deps import AnnotatorTokenDep, NowDep, SettingsDep, StoreDep, check_named
-from app.api.schemas import MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
+from app.api.schemas import ANNOTATOR_PATTERN, MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
 from db import shared_start
 
 router = APIRouter(prefix="/api/pairs", tags=["pairs"])
@@ -32,7 +32,8 @@ async def next_pair(
     store: StoreDep,
     settings: SettingsDep,
     now: NowDep,
-    annotator: Annotated[AnnotatorName, Query(description="who will label; 1 to 128 characters")],
+    annotator: Annotated[AnnotatorName, Query(description="who will label; 1 to 128 characters",
+                                               pattern=ANNOTATOR_PATTERN)],
     background: BackgroundTasks,
     authenticated: AnnotatorTokenDep,
 ) -> NextPairOut | Response:
