@@ -94,6 +94,7 @@ def create_app(settings: Settings, clock: Callable[[], dt.datetime] = utcnow) ->
         version=_version(),
         openapi_tags=TAGS,
         lifespan=lifespan,
+        strict_content_type=True,  # a JSON body only with Content-Type: application/json (no cross-site form posts)
     )
     app.state.settings = settings
     app.state.store = store

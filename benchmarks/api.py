@@ -61,8 +61,10 @@ class Connection:
     async def open(cls, port: int) -> "Connection":
         return cls(*await asyncio.open_connection("127.0.0.1", port))
 
-    async def request(self, method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
+    async def request(self, method: str, path: str, body: bytes = b"", token: str | None = None) -> tuple[int, bytes]:
         head = f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+        if token:
+            head += f"Authorization: Bearer {token}\r\n"
         if body:
             head += f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
         self.writer.write(head.encode() + b"\r\n" + body)
@@ -88,20 +90,20 @@ class Load:
         self.pickup: list[float] = []  # seconds from a 201 to the trainer's status naming that label
 
 
-async def labeller(port: int, name: str, stop_at: float, load: Load) -> int:
+async def labeller(port: int, name: str, stop_at: float, load: Load, token: str | None = None) -> int:
     connection = await Connection.open(port)
     ask = f"/api/pairs/next?annotator={name}"
     given = 0
     while time.perf_counter() < stop_at:
         started = time.perf_counter()
-        status, body = await connection.request("GET", ask)
+        status, body = await connection.request("GET", ask, token=token)
         load.timings["next"].append(time.perf_counter() - started)
         if status == 204:
             await asyncio.sleep(0.05)
             continue
         answer = json.dumps({"pair_id": json.loads(body)["pair_id"], "annotator": name, "preference": "left"})
         started = time.perf_counter()
-        status, body = await connection.request("POST", "/api/labels", answer.encode())
+        status, body = await connection.request("POST", "/api/labels", answer.encode(), token=token)
         answered = time.perf_counter()
         load.timings["label"].append(answered - started)
         if status == 201:
@@ -136,11 +138,13 @@ async def watch_trainer(run_dir: Path, load: Load, labelling: asyncio.Task) -> N
         await asyncio.sleep(STATUS_POLL_SECONDS)
 
 
-async def run_load(port: int, run_dir: Path, labellers: int, seconds: float) -> tuple[Load, int, float]:
+async def run_load(port: int, run_dir: Path, labellers: int, seconds: float,
+                   tokens: dict[str, str] | None = None) -> tuple[Load, int, float]:
     load = Load()
     started = time.perf_counter()
+    names = [f"bench-{i}" for i in range(labellers)]
     labelling = asyncio.ensure_future(asyncio.gather(
-        *(labeller(port, f"bench-{i}", started + seconds, load) for i in range(labellers))))
+        *(labeller(port, name, started + seconds, load, (tokens or {}).get(name)) for name in names)))
     watching = asyncio.ensure_future(watch_trainer(run_dir, load, labelling))
     counts = await labelling
     elapsed = time.perf_counter() - started
@@ -166,6 +170,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--pairs", type=int, default=60_000, help="pairs added for the load")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--auth", choices=("none", "tokens"), default="none",
+                        help="tokens: `dipper serve --auth tokens`, each labeller with its personal token")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
@@ -175,26 +181,31 @@ def main() -> None:
         launched = time.perf_counter()
         server = subprocess.Popen(
             [sys.executable, "-m", "app.cli", "serve", "--run-dir", str(run_dir), "--port", str(port),
-             "--viser-port", str(free_port()), *TRAINER_FLAGS],
+             "--viser-port", str(free_port()), "--auth", args.auth, *TRAINER_FLAGS],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
             env={**os.environ, "DIPPER_ADMIN_TOKEN": "bench"},
         )
         try:
-            first_pair = None
+            first_pair, tokens, first = None, None, {}
             while first_pair is None and time.perf_counter() - launched < 120:
                 try:
-                    response = httpx.get(f"{url}/api/pairs/next", params={"annotator": "first"}, timeout=2)
+                    if args.auth == "tokens" and not first:
+                        first = {"Authorization": "Bearer " + _link(url, "first")}
+                    response = httpx.get(f"{url}/api/pairs/next", params={"annotator": "first"}, timeout=2,
+                                         headers=first)
                     if response.status_code == 200:
                         first_pair = time.perf_counter() - launched
                 except httpx.TransportError:
                     pass
                 time.sleep(0.1)
             add_pairs(run_dir, args.pairs)
+            if args.auth == "tokens":
+                tokens = {f"bench-{i}": _link(url, f"bench-{i}") for i in range(args.labellers)}
             load_average = os.getloadavg()[0]
             episodes, load_started = trainer_status(run_dir, "episodes") or 0, time.perf_counter()
             processes = cpu_seconds(server)
             client_before = resource.getrusage(resource.RUSAGE_SELF)
-            load, labels, elapsed = uvloop.run(run_load(port, run_dir, args.labellers, args.seconds))
+            load, labels, elapsed = uvloop.run(run_load(port, run_dir, args.labellers, args.seconds, tokens))
             client_after = resource.getrusage(resource.RUSAGE_SELF)
             processes = {name: after - processes[name] for name, after in cpu_seconds(server).items()}
             episodes = (trainer_status(run_dir, "episodes") or 0) - episodes  # during the load and the wait after
@@ -208,7 +219,7 @@ def main() -> None:
 
     client_cpu = (client_after.ru_utime + client_after.ru_stime) - (client_before.ru_utime + client_before.ru_stime)
     result = {
-        "labellers": args.labellers, "seconds": round(elapsed, 1),
+        "labellers": args.labellers, "seconds": round(elapsed, 1), "auth": args.auth,
         "time_to_first_pair_s": round(first_pair, 2) if first_pair else None,
         "next_p50_ms": ms(load.timings["next"], 50), "next_p99_ms": ms(load.timings["next"], 99),
         "label_p50_ms": ms(load.timings["label"], 50), "label_p99_ms": ms(load.timings["label"], 99),
@@ -223,6 +234,14 @@ def main() -> None:
     }
     print(json.dumps(result))
     write_csv(args.out / "api.csv", [result])
+
+
+def _link(url: str, name: str) -> str:
+    """A personal token for ``name`` (POST /api/annotators with the admin token the server was given)."""
+    response = httpx.post(f"{url}/api/annotators", json={"annotator": name}, timeout=10,
+                          headers={"Authorization": "Bearer bench"})
+    response.raise_for_status()
+    return response.json()["token"]
 
 
 def cpu_seconds(server: subprocess.Popen) -> dict[str, float]:
