@@ -51,8 +51,29 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
 ROLLOUT_QUEUE_SIZE = 2  # episodes in flight to the 3-D view; the trainer drops one when it is full
 TRAINER_NICENESS = 10
-"""``dipper serve``'s trainer process runs this much nicer than the web app: when both want the
-same core, an annotator's request goes first and a gradient step waits."""
+"""``dipper serve``'s trainer process runs this much nicer than the web app once it has stored its
+first pairs: when both want the same core, an annotator's request goes first and a gradient step
+waits. Until then it runs at the server's priority, since the first pair is what a person waits for
+(a niced trainer beside a CPU-bound neighbour got about a tenth of a core while the server started)."""
+
+
+class _NiceOnceItServes:
+    """``train``'s ``on_episode`` for ``dipper serve``: renices the trainer by ``TRAINER_NICENESS``
+    after the first episode at whose end pairs are in the store (at once on a resumed run), and
+    passes each episode on to ``publish`` (the 3-D view's), if any."""
+
+    def __init__(self, publish=None) -> None:
+        self.publish = publish
+        self.niced = False
+
+    def __call__(self, trainer, episode) -> None:
+        if not self.niced and (trainer.sent_pairs or trainer.pairless):
+            import os
+
+            os.nice(TRAINER_NICENESS)
+            self.niced = True
+        if self.publish is not None:
+            self.publish(trainer, episode)
 
 
 def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
@@ -60,13 +81,11 @@ def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
 
     With ``rollout_queue`` it sends an episode now and then to the 3-D view (never blocking).
     """
-    import os
-
     from app.viewer import RolloutPublisher
     from trainer.train import train as run_training
 
-    os.nice(TRAINER_NICENESS)
-    run_training(config, progress=False, on_episode=None if rollout_queue is None else RolloutPublisher(rollout_queue),
+    publish = None if rollout_queue is None else RolloutPublisher(rollout_queue)
+    run_training(config, progress=False, on_episode=_NiceOnceItServes(publish),
                  own_run_dir=False)  # `dipper serve` holds the run folder's lock for it
 
 
@@ -246,11 +265,11 @@ def serve(
             from `dipper annotators add`); none: any name labels. Default: tokens when --host is not
             a loopback address (none there is refused), else none (or DIPPER_AUTH).
     """
+    from trainer.config import prepare_run_dir
     from trainer.run_lock import hold_run_dir
-    from trainer.train import prepare_run_dir
 
     config.validate()
-    run_dir, _ = prepare_run_dir(config)  # a bad folder fails here, before anything starts
+    run_dir, _ = prepare_run_dir(config, load=False)  # a bad folder fails here, before anything starts
     config.run_dir = str(run_dir)
     with hold_run_dir(run_dir, "dipper serve"):  # one owner per run folder; its trainer child runs under it
         _serve(config, run_dir, host, port, viser_port, undo_seconds, overlap, auth)
@@ -258,14 +277,12 @@ def serve(
 
 def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port: int, undo_seconds: float,
            overlap: float, auth: str | None = None) -> None:
-    import os
     import dataclasses
     import multiprocessing
+    import os
 
-    import uvicorn
-
-    from app.main import create_app
     from app.settings import Settings, SettingsError
+    from db import Store
 
     _check_port_free(host, port, "--port")
     try:
@@ -275,14 +292,18 @@ def _serve(config: TrainConfig, run_dir: Path, host: str, port: int, viser_port:
                                        allowed_hosts=settings.allowed_hosts + _host_names(host))
     except SettingsError as exc:
         raise ConfigError(str(exc)) from None
-    from db import Store
-
     Store(settings.database_url).close()  # upgrade an older store (or refuse a newer one: exit 2) before any process uses it
+    # The trainer first: the first pair a person waits for comes from it, and the web app's imports
+    # (FastAPI, uvicorn, the 3-D view) below run while it starts
     spawn = multiprocessing.get_context("spawn")
     rollout_queue = spawn.Queue(maxsize=ROLLOUT_QUEUE_SIZE)
     trainer = TrainerSupervisor(lambda: spawn.Process(target=_train_in_background, args=(config, rollout_queue),
                                                       daemon=True))
     trainer.start()
+    import uvicorn
+
+    from app.main import create_app
+
     page = f"http://{host}:{port}/"
     print(f"dipper: labelling page {page}   API docs {page}docs   run folder {run_dir}", flush=True)
     if settings.admin_token_generated:

@@ -116,6 +116,24 @@ def test_unreadable_checkpoint_is_reported_and_kept(tmp_path):
     assert missing.returncode == 2 and "dipper train" in missing.stderr
 
 
+def test_serve_refuses_an_unreadable_checkpoint_before_it_writes_anything(tmp_path, trained_run):
+    """`dipper serve` checks the checkpoint as a file (no torch before its trainer starts): a foreign
+    file and a truncated checkpoint are refused with exit 2, a whole one passes the check."""
+    from trainer.config import ConfigError, check_checkpoint_file
+
+    whole = (trained_run / "checkpoint.pt").read_bytes()
+    check_checkpoint_file(trained_run / "checkpoint.pt")
+    for name, content in (("foreign", b"not a checkpoint"), ("truncated", whole[: len(whole) // 2])):
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        (run_dir / "checkpoint.pt").write_bytes(content)
+        with pytest.raises(ConfigError, match="unreadable"):
+            check_checkpoint_file(run_dir / "checkpoint.pt")
+        result = dipper("serve", "--run-dir", str(run_dir), "--port", "0")
+        assert result.returncode == 2 and "unreadable" in result.stderr
+        assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt"]  # nothing written beside it
+
+
 def test_serve_refuses_a_busy_port_and_a_foreign_run_folder(trained_run, tmp_path):
     import socket
 

@@ -6,7 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from trainer.sac import SACConfig
+from trainer.sac_config import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
@@ -340,3 +340,55 @@ def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
     if given.get("pairing", "branch") == "branch" and given.get("segment_length", 0) in (0, 1):
         changes.update(MAZE_BRANCH)
     return dataclasses.replace(config, **changes)
+
+
+CHECKPOINT = "checkpoint.pt"
+"""The run folder's checkpoint (``trainer.train.Trainer.state_dict``)."""
+CONFIG = "config.json"
+"""The run folder's configuration, written once when the folder is made."""
+
+
+def unreadable_checkpoint(path: Path, exc: Exception) -> ConfigError:
+    return ConfigError(f"checkpoint {path} is unreadable ({type(exc).__name__}); move it away to start over, "
+                       "or pick a new --run-dir (nothing was changed)")
+
+
+def check_checkpoint_file(path: Path) -> None:
+    """``unreadable_checkpoint`` unless ``path`` is a whole torch.save archive (a zip whose every
+    member's CRC checks): a damaged or foreign file is refused without importing torch."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+            if bad is not None or not any(name.endswith("data.pkl") for name in archive.namelist()):
+                raise zipfile.BadZipFile(f"member {bad} is damaged" if bad else "no data.pkl")
+    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise unreadable_checkpoint(path, exc) from exc
+
+
+def prepare_run_dir(config: TrainConfig, load: bool = True) -> tuple[Path, dict | None]:
+    """Check the run folder before anything is written (its config.json must be the same
+    experiment, its checkpoint readable), make it, and return it with its checkpoint, if any. Without
+    ``load`` the checkpoint is only checked as a file (``check_checkpoint_file``) and None is
+    returned: nothing imports torch, so `dipper serve` starts its trainer sooner."""
+    run_dir = config.resolved_run_dir()
+    config_path = run_dir / CONFIG
+    if config_path.exists():
+        try:
+            saved = json.loads(config_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"{config_path} is unreadable ({exc}); fix or remove it, or pick a new --run-dir") from exc
+        config.check_same_experiment(saved)
+    checkpoint = None
+    if (run_dir / CHECKPOINT).exists():
+        if load:
+            from trainer.train import load_checkpoint
+
+            checkpoint = load_checkpoint(run_dir / CHECKPOINT)
+        else:
+            check_checkpoint_file(run_dir / CHECKPOINT)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not config_path.exists():
+        config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    return run_dir, checkpoint

@@ -1,15 +1,20 @@
-"""The tasks the trainer knows: how to build each environment and how a person judges progress."""
+"""The tasks the trainer knows: how to build each environment and how a person judges progress.
+
+Importing this module is cheap (numpy only): gymnasium, MuJoCo and the environments' registration
+come with the first ``TaskSpec.make``, so the command line (``trainer.config`` validates names
+against ``TASKS``) starts without them.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-import gymnasium as gym
 import numpy as np
 
-import trainer.gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-import trainer.envs  # noqa: F401  (registers the dipper environments)
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 
 def maze_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
@@ -83,6 +88,11 @@ class TaskSpec:
         return self.horizon // self.subgoal_period * self.subgoal_period
 
     def make(self, **kwargs) -> gym.Env:
+        import gymnasium as gym
+
+        import trainer.gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+        import trainer.envs  # noqa: F401  (registers the dipper environments)
+
         return gym.make(self.gym_id, max_episode_steps=self.horizon, **kwargs)
 
 

@@ -14,7 +14,6 @@ import copy
 import csv
 import datetime as dt
 import dataclasses
-import json
 import os
 import time
 from collections import deque
@@ -25,7 +24,16 @@ import numpy as np
 import torch
 
 from db import Segment, Store
-from trainer.config import LABEL_LEARNERS, PAIRLESS, ConfigError, TrainConfig
+from trainer.config import (
+    CHECKPOINT,
+    CONFIG,
+    LABEL_LEARNERS,
+    PAIRLESS,
+    ConfigError,
+    TrainConfig,
+    prepare_run_dir,
+    unreadable_checkpoint,
+)
 from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SharedValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
@@ -35,9 +43,7 @@ from trainer.tasks import TASKS
 from trainer.status import write_status
 from trainer.teacher import ScriptedTeacher
 
-CHECKPOINT = "checkpoint.pt"
 REPLAY = "replay.npz"  # the hindsight buffers, beside the checkpoint (streamed, never pickled)
-CONFIG = "config.json"
 METRICS = "metrics.csv"
 EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
 TEACHER_NAME = "scripted-teacher"
@@ -962,27 +968,7 @@ def load_checkpoint(path: Path) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many types for a damaged file
-        raise ConfigError(
-            f"checkpoint {path} is unreadable ({type(exc).__name__}); move it away to start over, "
-            "or pick a new --run-dir (nothing was changed)"
-        ) from exc
-
-
-def prepare_run_dir(config: TrainConfig) -> tuple[Path, dict | None]:
-    """Check the run folder before anything is written; return it and its checkpoint, if any."""
-    run_dir = config.resolved_run_dir()
-    config_path = run_dir / CONFIG
-    if config_path.exists():
-        try:
-            saved = json.loads(config_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{config_path} is unreadable ({exc}); fix or remove it, or pick a new --run-dir") from exc
-        config.check_same_experiment(saved)
-    checkpoint = load_checkpoint(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not config_path.exists():
-        config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
-    return run_dir, checkpoint
+        raise unreadable_checkpoint(path, exc) from exc
 
 
 def train(config: TrainConfig, progress: bool = True,
