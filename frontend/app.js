@@ -33,6 +33,7 @@ const state = {
   sessionLabels: 0,
   clipError: false, // the error shown is about a clip (cleared once both clips play)
   lastTime: new Map(), // video -> last currentTime seen, to notice loops
+  paused: false, // the annotator paused the clips (the pause button, p, Space, or the time bar)
 };
 
 // ---- messages -------------------------------------------------------------------------------
@@ -114,6 +115,7 @@ function restart(video) {
 }
 
 function playBoth() {
+  showPaused(false);
   for (const video of Object.values(videos)) {
     restart(video);
     video.play().catch((err) => {
@@ -123,8 +125,9 @@ function playBoth() {
 }
 
 function onCanPlay() {
-  // Start (or, after one clip was reloaded, restart) both together once both can play.
-  if (state.pair && bothCanPlay() && (videos.left.paused || videos.right.paused)) {
+  // Start (or, after one clip was reloaded, restart) both together once both can play; not while
+  // the annotator holds them paused (a seek of the time bar fires canplay too).
+  if (state.pair && !state.paused && bothCanPlay() && (videos.left.paused || videos.right.paused)) {
     if (state.clipError) showError("");
     state.clipError = false;
     playBoth();
@@ -145,6 +148,9 @@ function onTimeUpdate(event) {
   const other = video === videos.left ? videos.right : videos.left;
   const last = state.lastTime.get(video) ?? 0;
   state.lastTime.set(video, video.currentTime);
+  if (video === longer() && video.duration > 0 && document.activeElement !== $("scrub")) {
+    $("scrub").value = String(Math.round(1000 * video.currentTime / video.duration));
+  }
   if (video.currentTime + LOOP_JUMP_S < last) {
     // This clip looped, so it has played through. The longer clip (or either, when equally long)
     // sets the pace: restart the other, which has played through too, so both start again together;
@@ -209,6 +215,41 @@ function replay() {
 }
 $("replay").addEventListener("click", replay);
 
+// ---- pause and the time bar: both clips stop, or move, together -------------------------------
+function longer() {
+  return (videos.right.duration || 0) > (videos.left.duration || 0) ? videos.right : videos.left;
+}
+
+function showPaused(paused) {
+  state.paused = paused;
+  const button = $("pause");
+  button.setAttribute("aria-pressed", String(paused));
+  button.firstChild.textContent = paused ? "▶ Play " : "⏸ Pause ";
+}
+
+function setPaused(paused) {
+  if (!state.pair) return;
+  showPaused(paused);
+  for (const video of Object.values(videos)) {
+    if (paused) video.pause();
+    else video.play().catch((err) => { if (err.name !== "AbortError") showError(`cannot play the clip: ${err.message}`); });
+  }
+}
+$("pause").addEventListener("click", () => setPaused(!state.paused));
+
+$("scrub").addEventListener("input", () => {
+  // One moment in both clips: the longer clip's time, the shorter one held at its end past it.
+  // lastTime moves with it, so a jump back is not taken for a loop (playing through is not faked).
+  if (!state.pair || !(longer().duration > 0)) return;
+  setPaused(true);
+  const time = (Number($("scrub").value) / 1000) * longer().duration;
+  for (const video of Object.values(videos)) {
+    const to = Math.min(time, Math.max(0, (video.duration || 0) - 0.01));
+    state.lastTime.set(video, to);
+    video.currentTime = to;
+  }
+});
+
 // ---- pairs and answers ----------------------------------------------------------------------
 function canAnswer(preference) {
   // An answer waits until both clips have played through once; "skip" also when a clip cannot play.
@@ -222,6 +263,8 @@ const PLAYED_TEXT = { false: "playing…", true: "played ✓" };
 function updateControls() {
   for (const button of document.querySelectorAll(".answer")) button.disabled = !canAnswer(button.dataset.preference);
   $("replay").disabled = !state.answerable;
+  $("pause").disabled = !state.pair;
+  $("scrub").disabled = !state.pair;
   $("open-3d").classList.toggle("disabled", !state.answerable);
   $("undo").disabled = !state.lastAnswer || state.undoing || state.sending;
   const watch = $("watch");
@@ -283,8 +326,16 @@ function showPair(pair) {
   state.waiting = false;
   $("pair").classList.remove("waiting-state");
   $("waiting").hidden = true;
-  $("left-caption").textContent = `segment ${pair.left.segment_id}`;
-  $("right-caption").textContent = `segment ${pair.right.segment_id}`;
+  // "A" and "B", not the segment ids (a lower id is an older policy: a hint the judge should not
+  // have); the ids stay in data-segment and the tooltip, for the researcher
+  for (const [side, letter] of [["left", "A"], ["right", "B"]]) {
+    const caption = $(`${side}-caption`);
+    caption.textContent = letter;
+    caption.dataset.segment = String(pair[side].segment_id);
+    caption.title = `segment ${pair[side].segment_id}`;
+  }
+  showPaused(false);
+  $("scrub").value = "0";
   const watched = state.watched.has(pair.pair_id); // seen through before an undo: no need to wait again
   state.played = { left: watched, right: watched };
   loadPairContext(pair);
@@ -438,7 +489,8 @@ document.addEventListener("keydown", (event) => {
   if (event.repeat) return;
   const target = event.target;
   if (target instanceof HTMLElement && (target.isContentEditable || ["INPUT", "TEXTAREA", "SELECT"].includes(target.tagName))) {
-    if (!(target instanceof HTMLInputElement && target.type === "radio")) return; // typing a name
+    if (!(target instanceof HTMLInputElement && ["radio", "range"].includes(target.type))) return; // typing a name
+    if (target.type === "range" && event.key.startsWith("Arrow")) return; // arrows move the time bar
   }
   const undoKeys = (event.ctrlKey || event.metaKey) && !event.shiftKey && !event.altKey && (event.key === "z" || event.key === "Z");
   if (undoKeys) {
@@ -456,6 +508,9 @@ document.addEventListener("keydown", (event) => {
   } else if (event.key === "r" || event.key === "R") {
     event.preventDefault();
     replay();
+  } else if (event.key === "p" || event.key === "P" || (event.key === " " && !(target instanceof HTMLButtonElement))) {
+    event.preventDefault(); // Space on a focused button presses that button instead
+    setPaused(!state.paused);
   } else if (event.key in KEYS) {
     event.preventDefault();
     answer(KEYS[event.key]);

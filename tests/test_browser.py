@@ -229,8 +229,10 @@ def test_labelling_page_plays_both_clips_and_stores_the_arrow_key_answer(live_ru
         )
         assert page.evaluate("localStorage.getItem('dipper.annotator')") == "tester"
         assert page.text_content("#annotator-name") == "tester"
-        assert page.text_content("#left-caption") == f"segment {live_run.segment_ids[0]}"
-        assert page.text_content("#right-caption") == f"segment {live_run.segment_ids[1]}"
+        # "A" and "B", not the segment ids (an older policy's lower id is a hint); the ids stay as data
+        assert (page.text_content("#left-caption"), page.text_content("#right-caption")) == ("A", "B")
+        assert page.get_attribute("#left-caption", "data-segment") == str(live_run.segment_ids[0])
+        assert page.get_attribute("#right-caption", "data-segment") == str(live_run.segment_ids[1])
         page.wait_for_selector("#legend-list [data-marker='subgoal']")
         page.wait_for_function("() => document.getElementById('count-ready').textContent === '1'")
         assert page.is_visible("#waiting") is False
@@ -293,6 +295,45 @@ def test_the_scripted_labeller_labels_with_its_token_over_http(live_run):
                        json={"annotator": "ivan"}).json()["token"]
     assert label_over_http(live_run.url, "ivan", teacher, max_labels=1, idle_timeout=1.0, token=token) == 1
     assert [row[:2] for row in label_rows(live_run.db_file)] == [(live_run.pair_id, "ivan")]
+
+
+CLIP_TIMES = "() => [document.getElementById('video-left').currentTime, document.getElementById('video-right').currentTime]"
+PAUSED = "() => [...document.querySelectorAll('video')].map(v => v.paused)"
+
+
+def test_pause_and_the_time_bar_move_both_clips_together_and_fake_no_playing_through(live_run):
+    with chromium_page() as page:
+        problems: list[str] = []
+        page.on("pageerror", lambda error: problems.append(f"page error: {error}"))
+        page.on("console", lambda message: problems.append(message.text) if message.type == "error" else None)
+        page.goto(f"{live_run.url}/?annotator=tester")
+        page.wait_for_function(PLAYING, timeout=20_000)
+        # before either clip played through, a drag to the end and back is not "played through"
+        page.fill("#scrub", "990")
+        page.fill("#scrub", "10")
+        assert page.evaluate(PAUSED) == [True, True]
+        assert page.get_attribute("#pause", "aria-pressed") == "true"
+        page.wait_for_timeout(300)
+        assert page.evaluate(ANSWERS_DISABLED) == [True, True, True, True]
+        page.fill("#scrub", "500")  # both clips at the same moment: half of the (equally long) clips
+        page.wait_for_function("() => [...document.querySelectorAll('video')].every(v => v.readyState >= 2)")
+        left, right = page.evaluate(CLIP_TIMES)
+        duration = page.evaluate("document.getElementById('video-left').duration")
+        assert abs(left - duration / 2) < 0.1 and abs(right - left) < 0.05
+        page.wait_for_timeout(500)  # held: a seek's canplay does not restart them
+        assert page.evaluate(PAUSED) == [True, True] and page.evaluate(CLIP_TIMES) == [left, right]
+
+        page.keyboard.press("p")  # play again; both then play through and the answers wake up
+        assert page.evaluate(PAUSED) == [False, False]
+        wait_until_answerable(page)
+        page.keyboard.press(" ")  # Space pauses too
+        assert page.evaluate(PAUSED) == [True, True]
+        assert page.evaluate(ANSWERS_DISABLED) == [False, False, False, False]
+        page.keyboard.press("r")  # replay plays both from the start
+        page.wait_for_function(PLAYING, timeout=10_000)
+        assert page.get_attribute("#pause", "aria-pressed") == "false"
+        assert label_rows(live_run.db_file) == []  # none of it answered anything
+        assert problems == []
 
 
 def test_page_asks_for_a_name_and_shows_the_apis_error_for_a_missing_clip(live_run):
@@ -371,8 +412,8 @@ def test_u_undoes_the_last_answer_and_shows_that_pair_again(live_run):
         page.keyboard.press("u")
         page.wait_for_selector("#waiting", state="hidden", timeout=10_000)
         page.wait_for_function(PLAYING, timeout=20_000)
-        assert page.text_content("#left-caption") == f"segment {live_run.segment_ids[0]}"  # the same pair, again
-        assert page.text_content("#right-caption") == f"segment {live_run.segment_ids[1]}"
+        assert page.get_attribute("#left-caption", "data-segment") == str(live_run.segment_ids[0])  # the same pair, again
+        assert page.get_attribute("#right-caption", "data-segment") == str(live_run.segment_ids[1])
         ((row_id, _, _, _, retracted),) = label_rows(live_run.db_file, columns)
         assert row_id == first_id and retracted is not None  # kept, as a retraction
         assert "Undone" in page.text_content("#notice")
@@ -391,7 +432,7 @@ def test_u_undoes_the_last_answer_and_shows_that_pair_again(live_run):
 
         page.keyboard.press("Control+z")  # Ctrl+Z undoes too
         page.wait_for_selector("#waiting", state="hidden", timeout=10_000)
-        assert page.text_content("#left-caption") == f"segment {live_run.segment_ids[0]}"
+        assert page.get_attribute("#left-caption", "data-segment") == str(live_run.segment_ids[0])
         assert [r[4] is None for r in label_rows(live_run.db_file, columns)] == [False, False]
         page.keyboard.press("u")  # one answer is undone at a time: nothing left to undo
         page.wait_for_function("() => document.getElementById('notice').textContent.startsWith('Nothing to undo')")
