@@ -88,6 +88,19 @@ def server():
     server.stop()
 
 
+def test_the_distance_scale_reads_by_lightness_alone():
+    """Colour-blind safe: relative luminance rises strictly from 0 m to the scale's end (so the scale
+    needs no hue to read), and distances past the end are drawn as the end."""
+    from app.viewer.view import DISTANCE_SCALE
+
+    colors = distance_rgb(np.linspace(0.0, DISTANCE_SCALE, 11)).astype(np.float64) / 255
+    linear = np.where(colors <= 0.04045, colors / 12.92, ((colors + 0.055) / 1.055) ** 2.4)
+    luminance = linear @ np.array([0.2126, 0.7152, 0.0722])
+    assert np.all(np.diff(luminance) > 0) and luminance[-1] > 5 * luminance[0]
+    np.testing.assert_array_equal(distance_rgb(np.array([DISTANCE_SCALE * 3])), distance_rgb(np.array([DISTANCE_SCALE])))
+    assert distance_rgb(np.zeros((2, 3))).shape == (2, 3, 3)
+
+
 def test_geometry_sizes_match_the_mujoco_model(server):
     model = small_model()
     scene = ModelScene(server, model)

@@ -45,7 +45,11 @@ STEPS_PER_FRAME = 2
 RECENT_EPISODES = 20
 """Live rollouts kept for the episode picker."""
 DISTANCE_SCALE = 0.1
-"""Subgoal distance (m) drawn fully red; 0 is green (two maze cells: clearly missed)."""
+"""Subgoal distance (m) drawn at the scale's far end, bright yellow; 0 is dark blue (two maze cells: clearly missed)."""
+DISTANCE_COLORMAP = "cividis"
+"""matplotlib's colour-vision-deficiency-optimised map (Nuñez et al., 2018): its lightness rises
+steadily from 0 m to DISTANCE_SCALE, so the scale reads the same with any colour vision (red to
+green did not)."""
 FIGURES_EVERY = 5.0
 """Seconds between two reads of the run's status.json and metrics.csv."""
 GOAL_RADIUS = 0.02  # the maze's target0 site
@@ -87,11 +91,11 @@ def initial_camera(camera: mujoco.MjvCamera, zoom_out: float = 1.3) -> tuple[np.
 
 
 def distance_rgb(distance: np.ndarray) -> np.ndarray:
-    """(…, 3) uint8: green at 0 m, yellow at DISTANCE_SCALE / 2, red from DISTANCE_SCALE on."""
+    """(…, 3) uint8: ``DISTANCE_COLORMAP`` from 0 m (dark blue) to DISTANCE_SCALE and beyond (yellow)."""
+    from matplotlib import colormaps
+
     x = np.clip(np.asarray(distance, np.float64) / DISTANCE_SCALE, 0.0, 1.0)
-    red = np.clip(2 * x, 0, 1)
-    green = np.clip(2 - 2 * x, 0, 1)
-    return (np.stack([red, green * 0.8, np.zeros_like(x)], axis=-1) * 255).astype(np.uint8)
+    return (colormaps[DISTANCE_COLORMAP](x)[..., :3] * 255).round().astype(np.uint8)
 
 
 @dataclasses.dataclass
@@ -276,7 +280,8 @@ class ResearchView:
             gui.add_markdown(
                 "**red sphere** desired goal · **cyan spheres** subgoals g_t, numbered in order · "
                 "**dark line** achieved path · **short lines** g_t → achieved goal k steps later, "
-                f"green (0 m) to red (≥ {DISTANCE_SCALE:g} m): the subgoal distance of Fig. 3/4 · "
+                f"dark blue (0 m) to yellow (≥ {DISTANCE_SCALE:g} m, a colour-blind-safe scale): the subgoal "
+                "distance of Fig. 3/4 · "
                 "**pairs** left segment orange, right purple; walls only in the left maze orange, "
                 "only in the right maze purple")
 
