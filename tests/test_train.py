@@ -463,6 +463,25 @@ def test_an_undone_label_leaves_the_dpo_data_at_the_next_poll(tmp_path, holdout_
         store.close()
 
 
+def test_a_pair_pools_at_most_a_few_answers(make_segment):
+    """30 names answering one pair after two others: the soft label stays the mean of the first
+    ANSWERS_PER_PAIR answers, and an undo makes room for the next one."""
+    from trainer.train import ANSWERS_PER_PAIR, PreferenceDataset
+
+    data = PreferenceDataset()
+    first, second = make_segment(), make_segment()
+    first.id, second.id = 1, 2
+    data.add(first, second, 0.0, label_id=1, pair_id=7)
+    data.add(first, second, 0.0, label_id=2, pair_id=7)
+    for label_id in range(3, 33):
+        data.add(first, second, 1.0, label_id=label_id, pair_id=7)
+    assert len(data) == 1
+    assert data.preference[0] == pytest.approx((ANSWERS_PER_PAIR - 2) / ANSWERS_PER_PAIR)
+    data.remove({1})
+    data.add(first, second, 0.0, label_id=99, pair_id=7)  # room again: the next answer counts
+    assert data.preference[0] == pytest.approx((ANSWERS_PER_PAIR - 2) / ANSWERS_PER_PAIR)
+
+
 def test_several_answers_on_one_pair_are_one_soft_label(tmp_path):
     """Answers of several annotators on one pair are one DPO entry whose P(first preferred) is their
     mean; an undo takes its answer out of the mean; 30 names on one pair still make one entry."""

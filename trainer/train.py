@@ -91,12 +91,18 @@ class Episode:
         return float(np.linalg.norm(self.subgoals - reached, axis=-1).mean())
 
 
+ANSWERS_PER_PAIR = 8
+"""Most answers one pair's soft label pools (the first standing ones); later answers stay in the
+store (agreement, the export) but do not move DPO, so a crowd of invented names cannot outvote the
+first annotators of a pair, nor grow the trainer's memory."""
+
+
 class PreferenceDataset:
     """Labelled pairs ready for eq. 15: segment arrays stacked, y = P(segment 1 preferred).
 
     One entry per pair of the store: several annotators' answers on one pair are one soft label,
     the mean of their P(segment 1 preferred) (two who disagree make 0.5), so the data set grows
-    with pairs, not with answers, and many names answering one pair move it no more than one."""
+    with pairs, not with answers; at most ``ANSWERS_PER_PAIR`` answers count per pair."""
 
     def __init__(self) -> None:
         self.obs: list[np.ndarray] = []  # (2, L, S + C)
@@ -117,9 +123,12 @@ class PreferenceDataset:
 
     def add(self, first: Segment, second: Segment, preference: float, label_id: int | None = None,
             pair_id: int | None = None) -> None:
-        """A labelled pair; another answer on a pair already here joins its soft label."""
+        """A labelled pair; another answer on a pair already here joins its soft label (while it has
+        fewer than ``ANSWERS_PER_PAIR``)."""
         if pair_id is not None and pair_id in self._entry:
             i = self._entry[pair_id]
+            if len(self._answers[i]) >= ANSWERS_PER_PAIR:
+                return
             self._answers[i][label_id] = preference
             self.preference[i] = float(np.mean(list(self._answers[i].values())))
             return
