@@ -22,7 +22,13 @@ def _nfkc(value: object) -> object:
     return unicodedata.normalize("NFKC", value).strip() if isinstance(value, str) else value
 
 
+REPLACEMENT_CHARACTER = "\ufffd"  # what a decoder puts where bytes were not text: a name garbled on its way
+
+
 def _visible(name: str) -> str:
+    if REPLACEMENT_CHARACTER in name:
+        raise ValueError("must not contain U+FFFD (REPLACEMENT CHARACTER): the name was garbled on its way "
+                         "(not UTF-8?); type it again in plain letters")
     bad = next((c for c in name if unicodedata.category(c) in INVISIBLE_CATEGORIES), None)
     if bad is not None:
         raise ValueError(f"must not contain invisible or formatting characters (U+{ord(bad):04X}, "

@@ -150,6 +150,7 @@ def test_annotator_names_are_nfkc_normalised(client, seed, store):
     ({"annotator": "bad\x85name"}, "control characters"),  # C1: NEXT LINE
     ({"annotator": "ali\u200bce"}, "invisible or formatting characters (U+200B, ZERO WIDTH SPACE)"),
     ({"annotator": "\u202eecila"}, "U+202E"),  # a right-to-left override
+    ({"annotator": "al\ufffdce"}, "U+FFFD"),  # garbled on its way: not the name anyone typed
 ])
 def test_bad_annotator_is_422_and_leases_nothing(client, seed, db_rows, query, message):
     seed(1)
