@@ -191,6 +191,21 @@ def wait_until(predicate, timeout=20.0, what="condition"):
         time.sleep(0.05)
 
 
+def test_the_arm_is_cut_away_until_asked_for(view):
+    """The arm above the gripper (the env's see-through geoms, hidden in the clips too) is hidden so
+    it never covers the maze; "Show the arm" brings it back; the gripper itself always shows."""
+    arm = {int(view.unwrapped.model.geom_bodyid[g]) for g in view.see_through}
+    groups = view.scene.bodies._mesh_groups
+    arm_groups = [g for g in groups if set(g.body_ids.tolist()) <= arm]
+    gripper = view.unwrapped._gripper_body
+    assert arm_groups and all(not g.handle.visible for g in arm_groups)
+    assert any(gripper in g.body_ids.tolist() and g.handle.visible for g in groups)
+    view.show_arm.value = True
+    wait_until(lambda: all(g.handle.visible for g in arm_groups), what="the arm shown")
+    view.show_arm.value = False
+    wait_until(lambda: not any(g.handle.visible for g in arm_groups), what="the arm cut away again")
+
+
 def test_live_rollout_puts_goal_subgoals_path_and_distances_in_the_scene(trained, view):
     view.playing = False
     view.attach(trained["queue"])

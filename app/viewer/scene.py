@@ -104,6 +104,16 @@ class ModelScene:
                 if colors is not None:
                     group.handle.batched_colors = np.asarray(colors, np.uint8)[group.geom_ids]
 
+    def show_bodies(self, geom_ids, visible: bool) -> None:
+        """Show or hide the moving bodies all of whose geoms are among ``geom_ids`` (the env's
+        ``_see_through`` set: the arm above the gripper). mjviser draws one handle per group of
+        bodies; its ``_mesh_groups`` list is read here (mjviser is pinned: 0.0.14)."""
+        bodies = {int(self.model.geom_bodyid[g]) for g in geom_ids}
+        with self.server.atomic():
+            for group in self.bodies._mesh_groups:
+                if bodies and set(np.asarray(group.body_ids).tolist()) <= bodies:
+                    group.handle.visible = visible
+
     def show_state(self, data: mujoco.MjData) -> None:
         """Place every moving body as ``data`` has it (``xpos``/``xmat``, after kinematics)."""
         self.bodies.update_from_mjdata(data)

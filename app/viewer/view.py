@@ -244,6 +244,7 @@ class ResearchView:
         position, look_at = initial_camera(self.unwrapped.camera)  # the clips' view, from a little further back
         self.server.initial_camera.position = tuple(position)
         self.server.initial_camera.look_at = tuple(look_at)
+        self.see_through = sorted(getattr(self.unwrapped, "_see_through", ()))  # the arm above the gripper
         with self.server.atomic():
             self.scene = ModelScene(self.server, self.unwrapped.model)
             self.live = TrackNodes(self.server, "/live", rgb(SUBGOAL_RGBA), PATH_RGB, rgb(SUBGOAL_RGBA))
@@ -254,6 +255,8 @@ class ResearchView:
             self.live.frame.visible = False  # until the first rollout
             self.live.ghost.visible = False  # the arm itself shows where the gripper is
         self._build_gui()
+        self.scene.show_bodies(self.see_through, False)  # cut away until "Show the arm"
+        self.show_arm.on_update(lambda _event: self.scene.show_bodies(self.see_through, self.show_arm.value))
         self._show_model()  # the scene of the env's first reset, until a rollout comes
         self.threads = [threading.Thread(target=self._play, name="viewer-playback", daemon=True)]
         self.threads[0].start()
@@ -268,6 +271,9 @@ class ResearchView:
             self.showing = gui.add_markdown("Waiting for the trainer's first rollout.")
         with gui.add_folder("Playback"):
             self.slider = gui.add_slider("Step", min=0, max=1, step=1, initial_value=0)
+            self.show_arm = gui.add_checkbox(
+                "Show the arm", initial_value=False,
+                hint="the arm above the gripper is cut away, as in the clips, so it never hides the maze or the block")
             self.play_button = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
             self.robot_picker = gui.add_dropdown("Robot shows", options=("left", "right"), initial_value="left",
                                                  visible=False, hint="which segment of the pair the arm replays")
