@@ -247,9 +247,13 @@ def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
 
 
 RECIPE = {"higher_arch": "plan", "pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,
-          "branches_per_episode": 1, "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
+          "branches_per_episode": 1, "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8,
+          "query_ratio": 3, "query_selection": "uncertain"}
 PLAIN = {"higher_arch": "mlp", "pairing": "same-start", "branch_against": "draw", "branch_near": 0, "branch_candidates": 1,
-         "branches_per_episode": 3, "higher_plan_reach": 0, "higher_init_log_std": -1.0, "higher_updates": 2}
+         "branches_per_episode": 3, "higher_plan_reach": 0, "higher_init_log_std": -1.0, "higher_updates": 2,
+         "query_ratio": 1, "query_selection": "uniform"}
+BRANCH_KEYS = ("pairing", "branch_against", "branch_near", "branch_candidates", "branches_per_episode", "query_ratio",
+               "query_selection")
 
 
 @pytest.mark.parametrize(("env", "algo", "given", "expected"), [
@@ -261,11 +265,9 @@ PLAIN = {"higher_arch": "mlp", "pairing": "same-start", "branch_against": "draw"
     ("maze", "dipper-feasible", {"higher_arch": "mlp"}, PLAIN),
     # an explicit pairing or segment length keeps the plan π_U and leaves the branch settings out
     ("maze", "dipper-feasible", {"pairing": "same-start"},
-     {**RECIPE, **{k: PLAIN[k] for k in ("pairing", "branch_against", "branch_near", "branch_candidates",
-                                         "branches_per_episode")}}),
+     {**RECIPE, **{k: PLAIN[k] for k in BRANCH_KEYS}}),
     ("maze", "dipper-feasible", {"segment_length": 3},
-     {**RECIPE, **{k: PLAIN[k] for k in ("pairing", "branch_against", "branch_near", "branch_candidates",
-                                         "branches_per_episode")}}),
+     {**RECIPE, **{k: PLAIN[k] for k in BRANCH_KEYS}}),
 ])
 def test_task_defaults_depend_on_the_task_the_algo_and_the_switches_given(env, algo, given, expected):
     from trainer.config import task_defaults
@@ -279,8 +281,7 @@ def test_task_defaults_depend_on_the_task_the_algo_and_the_switches_given(env, a
 @pytest.mark.parametrize(("flags", "expected"), [
     ([], RECIPE),
     (["--algo", "hier"], PLAIN),
-    (["--pairing=same-start"], {**RECIPE, "pairing": "same-start", "branch_against": "draw", "branch_near": 0,
-                                "branch_candidates": 1, "branches_per_episode": 3}),
+    (["--pairing=same-start"], {**RECIPE, **{k: PLAIN[k] for k in BRANCH_KEYS}, "pairing": "same-start"}),
 ])
 def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_path):
     run_dir = tmp_path / "run"

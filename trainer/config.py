@@ -315,9 +315,12 @@ MAZE_PLAN = {"higher_arch": "plan", "higher_plan_reach": 3, "higher_init_log_std
 8 DPO steps an episode while labels last. Measured (README, ninth round): 0.78 success over 3 seeds in
 45 minutes against HIER's 0.33."""
 MAZE_BRANCH = {"pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,
-               "branches_per_episode": 1}
+               "branches_per_episode": 1, "query_ratio": 3, "query_selection": "uncertain"}
 """The maze's pairs by default, with the plan π_U: once an episode, two cells within 3 maze steps drawn
-from the saved state beside π_U's mode, k steps each, so a label compares subgoals from one state."""
+from the saved state beside π_U's mode, k steps each, so a label compares subgoals from one state; of
+the 3 pairs a branch step makes, the one whose implied preference under π_U is nearest 0.5 is sent
+(active selection), so the labels last the run. Measured (README, eleventh round): 0.81 over 3 seeds
+in 45 minutes with about 650–830 labels, against 0.78 with every pair sent and 1,000 labels."""
 PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo != "dipper-reparam")
 """The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised draw)."""
 
