@@ -51,29 +51,10 @@ def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)
 ROLLOUT_QUEUE_SIZE = 2  # episodes in flight to the 3-D view; the trainer drops one when it is full
 TRAINER_NICENESS = 10
-"""``dipper serve``'s trainer process runs this much nicer than the web app once it has stored its
-first pairs: when both want the same core, an annotator's request goes first and a gradient step
-waits. Until then it runs at the server's priority, since the first pair is what a person waits for
-(a niced trainer beside a CPU-bound neighbour got about a tenth of a core while the server started)."""
-
-
-class _NiceOnceItServes:
-    """``train``'s ``on_episode`` for ``dipper serve``: renices the trainer by ``TRAINER_NICENESS``
-    after the first episode at whose end pairs are in the store (at once on a resumed run), and
-    passes each episode on to ``publish`` (the 3-D view's), if any."""
-
-    def __init__(self, publish=None) -> None:
-        self.publish = publish
-        self.niced = False
-
-    def __call__(self, trainer, episode) -> None:
-        if not self.niced and (trainer.sent_pairs or trainer.pairless):
-            import os
-
-            os.nice(TRAINER_NICENESS)
-            self.niced = True
-        if self.publish is not None:
-            self.publish(trainer, episode)
+"""``dipper serve``'s trainer process runs this much nicer than the web app: when both want the
+same core, an annotator's request goes first and a gradient step waits. (Starting it at the
+server's priority until its first pairs were stored made no difference to the first pair: 20.4 and
+20.5 s against 20.9 s, beside two CPU-bound training runs; so it is niced from the start.)"""
 
 
 def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
@@ -81,11 +62,13 @@ def _train_in_background(config: TrainConfig, rollout_queue=None) -> None:
 
     With ``rollout_queue`` it sends an episode now and then to the 3-D view (never blocking).
     """
+    import os
+
     from app.viewer import RolloutPublisher
     from trainer.train import train as run_training
 
-    publish = None if rollout_queue is None else RolloutPublisher(rollout_queue)
-    run_training(config, progress=False, on_episode=_NiceOnceItServes(publish),
+    os.nice(TRAINER_NICENESS)
+    run_training(config, progress=False, on_episode=None if rollout_queue is None else RolloutPublisher(rollout_queue),
                  own_run_dir=False)  # `dipper serve` holds the run folder's lock for it
 
 
