@@ -1,6 +1,7 @@
 // The admin page: the annotators' table (GET /api/annotators), labels against pairs over time with the
 // budget's ETA (GET /api/annotators/timeline) and the store's and trainer's figures (GET /api/stats).
-// The admin token is asked for once and kept in this tab's sessionStorage.
+// The admin token is asked for once and kept in this tab's sessionStorage. "Personal links" makes an
+// annotator's link (POST /api/annotators) and shows it once.
 "use strict";
 
 const TOKEN_KEY = "dipper.admin-token";
@@ -146,6 +147,31 @@ $("token-form").addEventListener("submit", (event) => {
   sessionStorage.setItem(TOKEN_KEY, $("token-input").value.trim());
   $("token-input").value = "";
   refresh();
+});
+$("link-form").addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const token = sessionStorage.getItem(TOKEN_KEY);
+  if (!token) return askForToken("open the page with the admin token first");
+  const name = $("link-name").value.trim();
+  const response = await fetch("/api/annotators", {
+    method: "POST",
+    headers: { "Content-Type": "application/json", Authorization: `Bearer ${token}` },
+    body: JSON.stringify({ annotator: name }),
+  });
+  const out = $("link-made");
+  out.replaceChildren();
+  if (response.status === 401) return askForToken(await detail(response));
+  if (response.status !== 201) {
+    showError(await detail(response));
+    return;
+  }
+  showError("");
+  const made = await response.json();
+  const link = document.createElement("a");
+  link.href = made.url;
+  link.textContent = made.url;
+  out.append(`${made.annotator}'s link (give it to them; it is not shown again): `, link);
+  $("link-name").value = "";
 });
 $("forget-token").addEventListener("click", () => { clearTimeout(timer); askForToken(); });
 refresh();

@@ -530,6 +530,20 @@ def test_the_admin_page_asks_for_the_token_then_shows_annotators_figures_and_the
         assert page.text_content("#fig-alpha").startswith("– (1 pairs answered twice)")  # one value: α undefined
         assert page.eval_on_selector_all("#plot polyline", "lines => lines.length") == 2
         assert page.is_hidden("#token-form") and page.is_visible("#signed-in")
+        page.fill("#link-name", "carol")  # a personal link, made and shown once
+        page.press("#link-name", "Enter")
+        page.wait_for_selector("#link-made a")
+        link = page.get_attribute("#link-made a", "href")
+        assert link.startswith(f"{live_run.url}/?annotator=carol&token=")
+        token = link.rsplit("token=", 1)[1]
+        check = Store.for_run(live_run.run_dir)
+        try:
+            assert check.annotator_of_token(token) == "carol"
+        finally:
+            check.close()
+        page.fill("#link-name", "carol")  # a second link for the name: the API's 409 is shown
+        page.press("#link-name", "Enter")
+        page.wait_for_function("() => document.getElementById('error').textContent.includes('has a personal link')")
         page.reload()  # the token is kept for this tab
         page.wait_for_selector("#annotators tbody tr[data-annotator='bob']")
         page.click("#forget-token")
