@@ -294,3 +294,19 @@ def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_pa
     shown = dipper("train", "--env", "maze", *flags, "--help")
     assert shown.returncode == 0
     assert f"(default: {expected['pairing']})" in shown.stdout  # --help shows the defaults that apply
+
+
+def test_the_command_line_picks_the_offscreen_backend_before_anything_imports_mujoco():
+    """`dipper serve`'s server process imports mujoco (the 3-D view, the clip worker) after app.cli:
+    with MUJOCO_GL unset, importing the command line must already have set it (else MuJoCo picks
+    GLFW, clip rendering fails and the process aborts)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    code = "import os, app.cli; import mujoco; print(os.environ['MUJOCO_GL'])"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120,
+                            cwd=Path(__file__).resolve().parent.parent)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "egl"

@@ -1,6 +1,7 @@
 """The tasks the trainer knows: how to build each environment and how a person judges progress.
 
-Importing this module is cheap (numpy only): gymnasium, MuJoCo and the environments' registration
+Importing this module is cheap (numpy, and ``trainer.gl`` setting ``MUJOCO_GL``, which must happen
+before anything imports mujoco): gymnasium, MuJoCo and the environments' registration
 come with the first ``TaskSpec.make``, so the command line (``trainer.config`` validates names
 against ``TASKS``) starts without them.
 """
@@ -12,6 +13,8 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+import trainer.gl  # noqa: F401  (cheap: sets MUJOCO_GL before anything, the 3-D view included, imports mujoco)
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -90,7 +93,6 @@ class TaskSpec:
     def make(self, **kwargs) -> gym.Env:
         import gymnasium as gym
 
-        import trainer.gl  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
         import trainer.envs  # noqa: F401  (registers the dipper environments)
 
         return gym.make(self.gym_id, max_episode_steps=self.horizon, **kwargs)
