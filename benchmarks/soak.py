@@ -58,44 +58,54 @@ class Soak:
         self.events: list[tuple[float, str]] = []  # (time, what happened)
 
 
-async def timed(connection: Connection, method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
-    return await asyncio.wait_for(connection.request(method, path, body), REQUEST_TIMEOUT_S)
+class Labeller:
+    """One labeller's keep-alive connection: ``call`` times a request and records it; with no answer
+    within REQUEST_TIMEOUT_S (or a dropped connection) it counts the request and reconnects."""
+
+    def __init__(self, port: int, soak: Soak) -> None:
+        self.port, self.soak, self.connection = port, soak, None
+
+    async def call(self, kind: str, method: str, path: str, body: bytes = b"") -> tuple[int, bytes] | None:
+        if self.connection is None:
+            self.connection = await Connection.open(self.port)
+        started = time.perf_counter()
+        try:
+            status, answer = await asyncio.wait_for(self.connection.request(method, path, body), REQUEST_TIMEOUT_S)
+        except (TimeoutError, OSError, asyncio.IncompleteReadError):
+            self.soak.unanswered += 1
+            self.close()
+            return None
+        self.soak.samples.append((started, kind, time.perf_counter() - started, status))
+        return status, answer
+
+    def close(self) -> None:
+        if self.connection is not None:
+            self.connection.close()
+            self.connection = None
 
 
 async def labeller(port: int, name: str, stop_at: float, soak: Soak) -> None:
-    connection = await Connection.open(port)
+    client = Labeller(port, soak)
     ask = f"/api/pairs/next?annotator={name}"
     while time.perf_counter() < stop_at:
-        started = time.perf_counter()
-        try:
-            status, body = await timed(connection, "GET", ask)
-        except (TimeoutError, OSError, asyncio.IncompleteReadError):
-            soak.unanswered += 1
-            connection.close()
-            connection = await Connection.open(port)
+        got = await client.call("next", "GET", ask)
+        if got is None:
             continue
-        soak.samples.append((started, "next", time.perf_counter() - started, status))
-        if status != 200:
+        if got[0] != 200:
             await asyncio.sleep(0.05)
             continue
-        pair_id = json.loads(body)["pair_id"]
+        pair_id = json.loads(got[1])["pair_id"]
         answer = json.dumps({"pair_id": pair_id, "annotator": name, "preference": "left"}).encode()
         while time.perf_counter() < stop_at + REQUEST_TIMEOUT_S:  # a 503: the same answer again, as the page does
-            started = time.perf_counter()
-            try:
-                status, body = await timed(connection, "POST", "/api/labels", answer)
-            except (TimeoutError, OSError, asyncio.IncompleteReadError):
-                soak.unanswered += 1
-                connection.close()
-                connection = await Connection.open(port)
+            got = await client.call("label", "POST", "/api/labels", answer)
+            if got is None:
                 break
-            soak.samples.append((started, "label", time.perf_counter() - started, status))
-            if status == 201:
-                soak.acknowledged[json.loads(body)["label_id"]] = (pair_id, name)
-            if status != 503:
+            if got[0] == 201:
+                soak.acknowledged[json.loads(got[1])["label_id"]] = (pair_id, name)
+            if got[0] != 503:
                 break
             await asyncio.sleep(0.5)
-    connection.close()
+    client.close()
 
 
 def trainer_pid(server: subprocess.Popen) -> int | None:
