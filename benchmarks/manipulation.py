@@ -6,9 +6,9 @@ the real CLI (`dipper train`), then `dipper eval` scores it on held-out seeds. R
 success, labels used, subgoal distance, wall time, env steps/s and peak memory (RSS of the
 training process), writes `benchmarks/results/manipulation.csv` and a PNG of the success curves.
 
-    python benchmarks/manipulation.py --steps 200000 --minutes 55 --jobs 4 -- --lower.hidden 256 \
-        --lower.batch-size 256 --n-batches 20 --higher-hidden 256 --higher-layers 2   # the README's figures
-    python benchmarks/manipulation.py --steps 100000 --minutes 55 --jobs 4   # the same at the A.2.1 sizes
+    python benchmarks/manipulation.py --steps 200000 --minutes 55 --jobs 4   # the README's figures (default sizes)
+    python benchmarks/manipulation.py --steps 100000 --minutes 55 --jobs 4 -- --lower.hidden 512 \
+        --lower.batch-size 1024 --n-batches 10 --higher-hidden 512 --higher-layers 3   # at the A.2.1 sizes
     python benchmarks/manipulation.py --steps 2000 --envs push --algos dipper-reparam   # a smoke run
 """
 

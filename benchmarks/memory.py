@@ -2,7 +2,7 @@
 
 A training run only fills A.2.1's 1e7-transition buffer after ~44k episodes, far beyond a
 benchmark's budget, so this script builds the trainer at its defaults, writes synthetic episodes
-into every slot of the lower level's buffer, trains a few episodes (SAC at 3×512, batch 1024, and
+into every slot of the lower level's buffer, trains a few episodes (SAC at its default sizes and
 the DPO update), writes a checkpoint (which holds the buffer), and reports the process's peak
 resident memory after each stage.
 

@@ -44,6 +44,8 @@ class Segment:
     context: np.ndarray  # per-episode constant part of the scene (the maze cells); may be empty
     id: int | None = None
     behaviour_logp: np.ndarray | None = None  # (L,) log π_U(g_t | s_t) when g_t was proposed (DPO's reference)
+    states: np.ndarray | None = None  # (L, k, S) every primitive step's state (dpo-flat: what its π saw)
+    actions: np.ndarray | None = None  # (L, k, A) every primitive action taken (dpo-flat: what its π chose)
 
     @property
     def num_steps(self) -> int:
@@ -55,7 +57,8 @@ class Segment:
         return float(np.sum(self.step_rewards))
 
     _ARRAYS = ("desired_goal", "higher_obs", "subgoals", "achieved", "replay_states", "step_rewards", "context")
-    _OPTIONAL = ("behaviour_logp",)  # absent from segments stored before it existed (and from HIER's)
+    _OPTIONAL = ("behaviour_logp", "states", "actions")  # absent from segments stored before they existed,
+    # behaviour_logp from HIER's; states and actions only in dpo-flat's
 
     def arrays_to_bytes(self) -> bytes:
         buffer = io.BytesIO()

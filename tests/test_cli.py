@@ -7,6 +7,7 @@ import sqlite3
 from contextlib import closing
 from pathlib import Path
 
+import numpy as np
 import pytest
 from dipper_cli import dipper, small_flags
 
@@ -91,6 +92,7 @@ def test_rerun_resumes_from_the_checkpoint(trained_run):
         (["--algo", "ppo"], "unknown algo 'ppo'"),
         (["--pairing", "pairs"], "unknown pairing 'pairs'; use --pairing with one of: same-start, random"),
         (["--holdout-share", "1"], "--holdout-share must be in [0, 1)"),
+        (["--algo", "dpo-flat", "--pairing", "branch", "--segment-length", "1"], "--algo dpo-flat has no subgoals to branch on"),
         (["--steps", "-5"], "--steps must be >= 0"),
         (["--seed", "3", "--alpha", "0.7"], "made by another config"),
     ],
@@ -226,19 +228,28 @@ def test_serve_refuses_a_negative_undo_window(tmp_path):
     assert "--undo-seconds" in result.stderr and "got -1" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("algo", ["flat", "dipper-random"])
+@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat"])
 def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
-    """`dipper train --algo flat|dipper-random` then `dipper eval`: flat stores no pair or label and
-    takes no DPO step (held-out accuracy NaN); dipper-random learns from its labels like DIPPER."""
+    """`dipper train --algo flat|dipper-random|dpo-flat` then `dipper eval`: flat stores no pair or
+    label and takes no DPO step (held-out accuracy NaN); dipper-random learns from its labels like
+    DIPPER; dpo-flat learns from its labels and takes no SAC step (it has no primitive), and its
+    stored segments carry the primitive actions its policy chose."""
     from dipper_cli import train_then_eval
 
     run_dir = tmp_path / algo
     report = train_then_eval("maze", algo, 450, run_dir, SMALL, episodes=1)
     assert report["algo"] == algo and report["env_steps"] == 450 and 0.0 <= report["success_rate"] <= 1.0
     row = metrics(run_dir)[-1]
-    assert int(row["sac_updates"]) == 20 and row["eval_success_rate"] not in ("", "nan")
+    assert int(row["sac_updates"]) == (0 if algo == "dpo-flat" else 20) and row["eval_success_rate"] not in ("", "nan")
     with closing(sqlite3.connect(run_dir / "dipper.db")) as db:
         pairs = db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0]
+    if algo == "dpo-flat":
+        from db import Store
+
+        store = Store.for_run(run_dir)
+        segment = store.segment(1)
+        store.close()
+        assert segment.actions.shape[:2] == (segment.num_steps, 15) and np.abs(segment.actions).max() <= 1
     if algo == "flat":
         assert pairs == 0 and int(row["labels"]) == 0 and int(row["dpo_updates"]) == 0
         assert row["held_out_accuracy"] == "nan"
@@ -261,6 +272,7 @@ BRANCH_KEYS = ("pairing", "branch_against", "branch_near", "branch_candidates", 
     ("maze", "dipper-no-v", {}, RECIPE),
     ("maze", "hier", {}, PLAIN),  # HIER's π_U is SAC's: the plan π_U and branch pairs are DIPPER's
     ("maze", "dipper-reparam", {}, PLAIN),  # its feasibility gradient needs a reparameterised draw
+    ("maze", "dpo-flat", {}, PLAIN),  # it proposes no subgoals
     ("push", "dipper-feasible", {}, PLAIN),
     ("maze", "dipper-feasible", {"higher_arch": "mlp"}, PLAIN),
     # an explicit pairing or segment length keeps the plan π_U and leaves the branch settings out

@@ -381,3 +381,72 @@ def test_plan_value_channel_is_the_primitives_value_of_each_cell_it_may_propose(
     trainer.store.close()
     with pytest.raises(ConfigError, match="--higher-plan-value"):
         TrainConfig(env="maze", higher_arch="plan", higher_plan_value=True).validate()
+
+
+def test_kl_to_uniform_matches_a_monte_carlo_estimate_and_grows_as_the_policy_narrows():
+    """dpo-flat's regulariser: KL(π ‖ uniform on the box) = E_π[log π(a)] + log vol(box), estimated
+    here with torch.distributions' tanh-Gaussian and set against ``kl_to_uniform``'s closed form."""
+    torch.manual_seed(0)
+    low, high = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    policy = SubgoalPolicy(3, low, high, hidden=8, layers=1)
+    inputs = torch.randn(4, 3)
+    kls = []
+    for log_std in (-2.0, -0.5, 0.0):
+        with torch.no_grad():
+            policy.net[-1].bias[2:] = log_std
+        mean, std = (t.detach() for t in policy.gaussian(inputs))
+        pi = TransformedDistribution(Normal(mean, std.exp()), [TanhTransform(cache_size=1)])
+        draws = pi.rsample((20_000,))
+        expected = (pi.log_prob(draws).sum(-1) + 2 * np.log(2.0)).mean(0)
+        estimate = torch.stack([policy.kl_to_uniform(inputs) for _ in range(4_000)]).mean(0).detach()
+        torch.testing.assert_close(estimate, expected, atol=0.05, rtol=0.02)
+        kls.append(float(estimate.mean()))
+    assert kls[0] > kls[1] > kls[2] > 0  # a narrower π is further from uniform; KL ≥ 0
+
+
+def test_dpo_flat_acts_with_its_own_policy_and_its_loss_is_eq15_over_primitive_actions(tmp_path):
+    """``--algo dpo-flat``: the policy chooses every primitive action, segments carry those actions,
+    and the DPO loss of a labelled pair is −log σ(α Σ_t (log π(a¹_t|s¹_t, g*) − log π(a²_t|s²_t, g*)))
+    with log π from torch.distributions' tanh-Gaussian (the uniform reference cancels)."""
+    from db import Store
+    from trainer.config import TrainConfig
+    from trainer.losses import dipper_loss
+    from trainer.sac import SACConfig
+    from trainer.train import PreferenceDataset, Trainer
+
+    config = TrainConfig(algo="dpo-flat", run_dir=str(tmp_path), segment_length=3, alpha=0.5, holdout_share=0.0,
+                         lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10),
+                         higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1)
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    assert trainer.policy.subgoal_dim == trainer.env.action_space.shape[0]
+    episode = trainer.train_episode()
+    trainer.train_episode()  # the twin: its pairs go to the teacher
+    assert trainer.sac_updates == 0 and trainer.dpo_updates > 0 and len(trainer.preferences) > 0
+    first, second = trainer.cut_segments(episode)[:2]
+    k, length = trainer.k, config.segment_steps()
+    assert first.actions.shape == (length, k, episode.action.shape[1])
+    np.testing.assert_array_equal(second.actions.reshape(-1, episode.action.shape[1]),
+                                  episode.action[length * k : 2 * length * k])
+    np.testing.assert_array_equal(first.states.reshape(-1, first.states.shape[-1]), episode.state[: length * k])
+
+    data = PreferenceDataset()
+    data.add(first, second, 1.0)
+    batch = data.batch(np.arange(1))
+    f = trainer.dpo_forward(batch)
+    loss = dipper_loss(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1], f["preference"],
+                       config.alpha, trainer.signed_lam())
+
+    def log_pi(segment):  # by hand: π's tanh-Gaussian on the normalised [state, context, g*] of each step
+        states = segment.states.reshape(-1, segment.states.shape[-1])
+        obs = np.concatenate([states, np.tile(segment.context, (len(states), 1))], 1)
+        goal = np.tile(segment.desired_goal, (len(states), 1))
+        mean, log_std = trainer.policy.gaussian(trainer.higher_inputs(obs, goal))
+        pi = TransformedDistribution(Normal(mean, log_std.exp()), [TanhTransform()])
+        actions = torch.as_tensor(segment.actions.reshape(len(states), -1)).clamp(-1 + 1e-6, 1 - 1e-6)
+        return pi.log_prob(actions).sum()
+
+    with torch.no_grad():
+        z = config.alpha * (log_pi(first) - log_pi(second))
+        expected = -torch.nn.functional.logsigmoid(z)
+    torch.testing.assert_close(loss.detach(), expected, atol=1e-3, rtol=1e-3)
+    trainer.store.close()

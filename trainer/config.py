@@ -10,10 +10,15 @@ from trainer.sac_config import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
-ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "oracle", "flat")
-LABEL_LEARNERS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random")
-"""The algos whose higher level π_U learns from labels (DPO, eq. 15); hier, oracle and flat learn
-nothing from them (held-out accuracy NaN, no DPO step, no branches or one-step twin exploration)."""
+ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "oracle", "flat",
+         "dpo-flat")
+LABEL_LEARNERS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "dpo-flat")
+"""The algos whose policy learns from labels (DPO, eq. 15): π_U over subgoals, or dpo-flat's π over
+primitive actions; hier, oracle and flat learn nothing from them (held-out accuracy NaN, no DPO
+step, no branches or one-step twin exploration)."""
+ACTION_LEARNERS = ("dpo-flat",)
+"""The algos whose DPO policy chooses primitive actions, not subgoals (§5's DPO-FLAT): no higher level,
+no SAC primitive; its segments carry every primitive step's state and action."""
 PAIRLESS = ("flat",)
 """The algos that form no preference pairs at all (no higher level a label could speak of): no
 twins, no branches, no segments, pairs or labels in the store."""
@@ -49,9 +54,13 @@ class TrainConfig:
     of the lower critic's width and depth on (s, g), drawn from --seed, squashed into V_L^k's range
     [−1/(1−γ), 0] as −σ(raw)/(1−γ), saved in the checkpoint; Fig. 5's random reference), hier (SAC on the environment
     reward), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
-    path, to measure the primitive alone) or flat (no higher level: single-level goal-conditioned
+    path, to measure the primitive alone), flat (no higher level: single-level goal-conditioned
     SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
-    task's demonstration and imitation term where it has one; no pairs, labels or DPO)"""
+    task's demonstration and imitation term where it has one; no pairs, labels or DPO) or dpo-flat
+    (§5's DPO-FLAT: one tanh-Gaussian policy π(a | s, g*) over primitive actions, trained only by
+    DPO on labels of primitive-level segments with a uniform reference, so eq. 15's logit is
+    α Σ Δlog π and --dpo-kl weighs KL(π ‖ uniform) = −H(π) + const, entropy maximisation; no SAC,
+    no demonstration)"""
     teacher: str = "scripted"
     """who labels pairs: scripted (in-process, B-Pref models) or none (labels come from the store)"""
     steps: int = 50_000
@@ -124,10 +133,10 @@ class TrainConfig:
     """KL weight α of eq. 5 and 15"""
     lam: float = 0.05
     """primitive-regularisation weight λ of eq. 8 and 15 (dipper-no-v sets it to 0)"""
-    higher_hidden: int = 512
-    """width of the higher-level policy's hidden layers (A.2.1: 512)"""
-    higher_layers: int = 3
-    """hidden layers of the higher-level policy (A.2.1: 3)"""
+    higher_hidden: int = 256
+    """width of the higher-level policy's hidden layers (A.2.1: 512; the CPU size every benchmark here ran with)"""
+    higher_layers: int = 2
+    """hidden layers of the higher-level policy (A.2.1: 3; the CPU size every benchmark here ran with)"""
     higher_arch: str = "mlp"
     """π_U's network: mlp (A.2.1), conv (maze only: 3×3 convolutions over the maze grid with the
     gripper and the goal drawn in, ``trainer.higher.MazeEncoder``, beside the MLP) or plan (maze
@@ -175,10 +184,10 @@ class TrainConfig:
     holdout_share: float = 0.1
     """share of labelled pairs kept out of DPO to measure π_U's implied-preference accuracy (their
     segments are in no training pair)"""
-    n_batches: int = 10
-    """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle)"""
+    n_batches: int = 20
+    """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle of batch 1024; 20 of batch 256 here)"""
     lower: SACConfig = dataclasses.field(default_factory=SACConfig)
-    """the lower-level primitive (A.2.1 defaults)"""
+    """the lower-level primitive (A.2.1 but for its CPU sizes)"""
     teacher_model: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
     """the scripted teacher's B-Pref model"""
     eval_every: int = 50
@@ -253,6 +262,10 @@ class TrainConfig:
         if not 1 <= self.branch_candidates <= 8:
             raise ConfigError(f"--branch-candidates must be in [1, 8] (each costs k env steps per branch step); "
                               f"got {self.branch_candidates}")
+        if self.algo in ACTION_LEARNERS and (self.pairing == "branch" or self.twin_explore != "all"
+                                             or self.higher_arch != "mlp"):
+            raise ConfigError(f"--algo {self.algo} has no subgoals to branch on, explore at one step or plan over: "
+                              "use --pairing same-start or random, --twin-explore all and --higher-arch mlp")
         if self.branch_candidates > 1 and self.pairing != "branch":
             raise ConfigError(f"--branch-candidates {self.branch_candidates} draws several branches per branch step; "
                               "add --pairing branch or drop it")
@@ -321,8 +334,9 @@ from the saved state beside π_U's mode, k steps each, so a label compares subgo
 the 3 pairs a branch step makes, the one whose implied preference under π_U is nearest 0.5 is sent
 (active selection), so the labels last the run. Measured (README, eleventh round): 0.81 over 3 seeds
 in 45 minutes with about 650–830 labels, against 0.78 with every pair sent and 1,000 labels."""
-PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo != "dipper-reparam")
-"""The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised draw)."""
+PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ("dipper-reparam", *ACTION_LEARNERS))
+"""The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised
+draw; dpo-flat proposes no subgoals)."""
 
 
 def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,

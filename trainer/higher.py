@@ -334,6 +334,22 @@ class SubgoalPolicy(nn.Module):
         return (log_p.exp() * (log_p - other_log_p)).sum(-1)
 
 
+    def kl_to_uniform(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
+        """KL(π ‖ uniform on the box) per input row, one reparameterised draw: dpo-flat's regulariser,
+        eq. 5's KL with the uniform reference of §5 (−H(π) + the box's log-volume, entropy maximisation).
+
+        With g = low + (tanh(u) + 1) · half, u ~ N(μ, σ²): log π(g) = log N(u) − Σ log(1 − tanh²u) − Σ log
+        half, and the uniform density is Π 1/(2 half), so KL = −Σ (log σ + ½ log 2πe) − E[Σ log(1 −
+        tanh²u)] + d log 2 (the box's size cancels). Gaussian π_U only."""
+        if self.planner is not None:
+            raise ValueError("kl_to_uniform is for the Gaussian policy; the plan π_U is a categorical over cells")
+        mean, log_std = self.gaussian(inputs, anchor)
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        log_one_minus_tanh2 = 2 * (math.log(2) - u - F.softplus(-2 * u))
+        gaussian_entropy = log_std + 0.5 * math.log(2 * math.pi * math.e)
+        return (-gaussian_entropy - log_one_minus_tanh2 + math.log(2)).sum(-1)
+
+
 class RandomValue(nn.Module):
     """``--algo dipper-random``'s V_rand(s, g): a fixed random function in place of the primitive's
     value V_L^k in eq. 9's reference π_ref ∝ exp(m · V) (and so in eq. 15's λΔV term), Fig. 5's

@@ -8,18 +8,21 @@ from dataclasses import dataclass
 
 @dataclass
 class SACConfig:
-    """Goal-conditioned SAC + HER hyper-parameters (appendix A.2.1 unless noted)."""
+    """Goal-conditioned SAC + HER hyper-parameters (appendix A.2.1 unless noted; the sizes are the
+    CPU sizes every benchmark here ran with)."""
 
-    hidden: int = 512
-    """Units in each hidden layer of the actor and the critics."""
+    hidden: int = 256
+    """Units in each hidden layer of the actor and the critics (A.2.1: 512; 256 learns more per
+    CPU-second, README "Defaults per task")."""
     layers: int = 3
     """Hidden layers in the actor and the critics."""
     lr_actor: float = 1e-3
     """Adam learning rate of the actor (pi_lr)."""
     lr_critic: float = 1e-3
     """Adam learning rate of the twin critics (Q_lr)."""
-    batch_size: int = 1024
-    """Transitions per gradient step."""
+    batch_size: int = 256
+    """Transitions per gradient step (A.2.1: 1024; 256 with twice the steps per episode learns more
+    per CPU-second, README "Defaults per task")."""
     alpha: float = 0.05
     """Fixed entropy weight of SAC (no automatic tuning)."""
     gamma: float = 0.98

@@ -25,6 +25,7 @@ import torch
 
 from db import Segment, Store
 from trainer.config import (
+    ACTION_LEARNERS,
     CHECKPOINT,
     CONFIG,
     LABEL_LEARNERS,
@@ -105,11 +106,12 @@ class PreferenceDataset:
     with pairs, not with answers; at most ``ANSWERS_PER_PAIR`` answers count per pair."""
 
     def __init__(self) -> None:
-        self.obs: list[np.ndarray] = []  # (2, L, S + C)
+        # per decision (``decision_steps``: N = L subgoals, or L · k actions for dpo-flat)
+        self.obs: list[np.ndarray] = []  # (2, N, S + C)
         self.goal: list[np.ndarray] = []  # (2, G)
-        self.achieved: list[np.ndarray] = []  # (2, L, G) achieved goal when each subgoal was set
-        self.subgoals: list[np.ndarray] = []  # (2, L, G)
-        self.reference: list[np.ndarray] = []  # (2, L) behaviour log π_U (zeros where none was stored)
+        self.achieved: list[np.ndarray] = []  # (2, N, G) achieved goal when each choice was made
+        self.subgoals: list[np.ndarray] = []  # (2, N, G) the subgoals (dpo-flat: (2, N, A) the actions)
+        self.reference: list[np.ndarray] = []  # (2, N) behaviour log π_U (zeros where none was stored)
         self.preference: list[float] = []
         self.label_ids: list[int | None] = []  # the store's first label behind each entry (None: not from the store)
         self.pair_ids: list[int | None] = []  # the store's pair of each entry (None: not from the store)
@@ -132,18 +134,15 @@ class PreferenceDataset:
             self._answers[i][label_id] = preference
             self.preference[i] = float(np.mean(list(self._answers[i].values())))
             return
-        pair = (first, second)
-        self.obs.append(np.stack([segment_observations(s) for s in pair]))
-        self.goal.append(np.stack([s.desired_goal for s in pair]))
-        self.achieved.append(np.stack([s.achieved[:, 0] for s in pair]))
-        self.subgoals.append(np.stack([s.subgoals for s in pair]))
-        self.reference.append(np.stack([s.behaviour_logp if s.behaviour_logp is not None
-                                        else np.zeros(s.num_steps, np.float32) for s in pair]))
+        pair = [decision_steps(s) for s in (first, second)]
+        for items, part in zip((self.obs, self.achieved, self.subgoals, self.reference), zip(*pair)):
+            items.append(np.stack(part))
+        self.goal.append(np.stack([first.desired_goal, second.desired_goal]))
         self.preference.append(preference)
         self.label_ids.append(label_id)
         self.pair_ids.append(pair_id)
-        self.segment_ids.update(s.id for s in pair if s.id is not None)
-        self._pair_segments.append({s.id for s in pair if s.id is not None})
+        self.segment_ids.update(s.id for s in (first, second) if s.id is not None)
+        self._pair_segments.append({s.id for s in (first, second) if s.id is not None})
         self._answers.append({label_id: preference})
         if pair_id is not None:
             self._entry[pair_id] = len(self) - 1
@@ -194,6 +193,21 @@ def segment_observations(segment: Segment) -> np.ndarray:
     return np.concatenate([segment.higher_obs, context], axis=1)
 
 
+def decision_steps(segment: Segment) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The decisions eq. 15 sums over in a segment, as (observations (N, S + C), achieved goals (N, G)
+    when each was taken, choices (N, D), reference log-probabilities (N,)): its L subgoals (N = L),
+    or for a segment that carries primitive actions (dpo-flat) its L · k actions, whose uniform
+    reference is a constant that cancels between two segments (zeros)."""
+    if segment.actions is None:
+        reference = segment.behaviour_logp if segment.behaviour_logp is not None else np.zeros(segment.num_steps, np.float32)
+        return segment_observations(segment), segment.achieved[:, 0], segment.subgoals, reference
+    states = segment.states.reshape(-1, segment.states.shape[-1])
+    context = np.broadcast_to(segment.context, (len(states), segment.context.shape[0]))
+    actions = segment.actions.reshape(-1, segment.actions.shape[-1])
+    achieved = segment.achieved[:, :-1].reshape(-1, segment.achieved.shape[-1])
+    return np.concatenate([states, context], axis=1), achieved, actions, np.zeros(len(actions), np.float32)
+
+
 class Trainer:
     """Owns the environment, both levels, the buffers and the store of one run."""
 
@@ -218,13 +232,14 @@ class Trainer:
         self.subgoal_low = np.asarray(unwrapped.subgoal_low, np.float32)
         self.subgoal_high = np.asarray(unwrapped.subgoal_high, np.float32)
 
+        self.acts = config.algo in ACTION_LEARNERS  # dpo-flat: a DPO policy over actions, no SAC primitive
         # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1)
         self.lower = GoalSAC(obs_dim, goal_dim, action_dim, config.lower, seed=config.seed)
         self.lower_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower)
         # §5: push, pick and place and kitchen give every algorithm one scripted demonstration,
         # stored in the replay buffer and imitated by the lower level (GoalSAC.update's Q-filtered
         # behaviour cloning, on the demonstration's own hindsight-relabelled transitions)
-        self.demo = record_demo(config.env) if self.task.demo else None
+        self.demo = record_demo(config.env) if self.task.demo and not self.acts else None  # dpo-flat learns no SAC to imitate in
         self.demo_buffer: HERBuffer | None = None
         if self.demo is not None:
             self.demo_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower, n_episodes=1)
@@ -240,11 +255,15 @@ class Trainer:
             # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
             self.higher_buffer = self._buffer(self.higher_steps, goal_dim, dataclasses.replace(config.lower, her_window=0))
         else:
-            self.policy = self.new_policy(obs_dim + goal_dim)
+            # dpo-flat: one π(a | s, g*) over the primitive's action box instead of π_U over subgoals
+            box = (-np.ones(action_dim, np.float32), np.ones(action_dim, np.float32)) if self.acts else None
+            self.policy = self.new_policy(obs_dim + goal_dim, box)
             self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=config.higher_lr)
-            self.lam = 0.0 if config.algo == "dipper-no-v" else config.lam
-            # π_anchor of the KL term: an EMA of π_U's parameters (only its copy's forward pass is used)
-            self.anchor_policy = copy.deepcopy(self.policy).requires_grad_(False) if config.dpo_kl > 0 else None
+            self.lam = 0.0 if config.algo in ("dipper-no-v", *ACTION_LEARNERS) else config.lam
+            # π_anchor of the KL term: an EMA of π_U's parameters (only its copy's forward pass is used);
+            # dpo-flat's KL is to the uniform policy instead (``SubgoalPolicy.kl_to_uniform``)
+            anchored = config.dpo_kl > 0 and not self.acts
+            self.anchor_policy = copy.deepcopy(self.policy).requires_grad_(False) if anchored else None
         # dipper-random: eq. 9's π_ref ∝ exp(m V) on a fixed random V_rand instead of V_L^k (``reference_values``)
         self.random_value = RandomValue(
             obs_dim, self.subgoal_low, self.subgoal_high, config.lower.hidden, config.lower.layers,
@@ -289,8 +308,9 @@ class Trainer:
         """``--higher-plan-value``: the primitive's V_L^k(s, g)·(1 − γ), read live by π_U's cell network."""
         return SharedValue(self.lower.value, 1.0 - self.config.lower.gamma)
 
-    def new_policy(self, input_dim: int) -> SubgoalPolicy:
-        """π_U as ``--higher-hidden``, ``--higher-layers``, ``--higher-arch`` and ``--higher-init-log-std`` make it."""
+    def new_policy(self, input_dim: int, box: tuple[np.ndarray, np.ndarray] | None = None) -> SubgoalPolicy:
+        """π_U as ``--higher-hidden``, ``--higher-layers``, ``--higher-arch`` and ``--higher-init-log-std`` make it,
+        over the subgoal box, or over ``box`` (dpo-flat: the action box)."""
         config, unwrapped = self.config, self.env.unwrapped
         encoder = planner = None
         grid = (unwrapped.maze.shape, unwrapped.grid_origin, unwrapped.cell_size, self.state_dim) if config.env == "maze" else None
@@ -299,7 +319,8 @@ class Trainer:
         if config.higher_arch == "plan":
             planner = MazePlanner(*grid, goal_bonus=config.higher_goal_bonus, straight_line=config.higher_plan_straight,
                                   reach=config.higher_plan_reach, value=self.plan_value() if config.higher_plan_value else None)
-        return SubgoalPolicy(input_dim, self.subgoal_low, self.subgoal_high, config.higher_hidden, config.higher_layers,
+        low, high = box or (self.subgoal_low, self.subgoal_high)
+        return SubgoalPolicy(input_dim, low, high, config.higher_hidden, config.higher_layers,
                              init_log_std=config.higher_init_log_std, encoder=encoder, planner=planner)
 
     def _buffer(self, horizon: int, action_dim: int, sac: SACConfig, n_episodes: int | None = None) -> HERBuffer:
@@ -324,7 +345,9 @@ class Trainer:
         return self.higher_normalizer.normalize(x)
 
     def anchor(self, goal: np.ndarray, achieved: np.ndarray) -> np.ndarray | None:
-        """The point subgoals are proposed as offsets from (``--subgoal-anchor``)."""
+        """The point subgoals are proposed as offsets from (``--subgoal-anchor``; none for dpo-flat's actions)."""
+        if self.acts:
+            return None
         return {"goal": goal, "state": achieved, "none": None}[self.config.subgoal_anchor]
 
     def hier_subgoal(self, action: np.ndarray, achieved: np.ndarray) -> np.ndarray:
@@ -347,9 +370,10 @@ class Trainer:
         within that many maze steps of the gripper; either way its log π_U stays π_U's own.
 
         ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path;
-        ``--algo flat`` has no higher level: the primitive always chases g* (clipped to the box)."""
+        ``--algo flat`` and ``dpo-flat`` have no higher level: the primitive (dpo-flat: its π) always
+        chases g* (clipped to the box)."""
         goal = obs["desired_goal"]
-        if self.config.algo == "flat":
+        if self.config.algo in ("flat", *ACTION_LEARNERS):
             subgoal = np.clip(goal, self.subgoal_low, self.subgoal_high).astype(np.float32)
             return subgoal, np.zeros_like(subgoal), 0.0
         if self.config.algo == "oracle":
@@ -381,11 +405,17 @@ class Trainer:
         info: dict = {"is_success": False}
         trace = []
         for _ in range(self.k):
-            action = self.lower.act(obs["observation"], subgoal, explore=explore)
+            action = self.flat_action(obs, explore) if self.acts else self.lower.act(obs["observation"], subgoal, explore=explore)
             obs, _, _, _, info = step(action)
             trace.append((obs["observation"][: self.state_dim], obs["achieved_goal"], action,
                           env.unwrapped.get_replay_state()))
         return obs, info, trace
+
+    def flat_action(self, obs: dict, explore: bool) -> np.ndarray:
+        """dpo-flat: a ~ π(·|s, g*), its mean when not exploring."""
+        with torch.no_grad():
+            inputs = self.higher_inputs(obs["observation"], obs["desired_goal"])
+            return self.policy.sample(inputs, deterministic=not explore).numpy()
 
     def branch(self, env, obs: dict, step: int, noise_seed: int | None, tried: list[np.ndarray] = ()) -> Branch:
         """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``; log σ raised by
@@ -495,6 +525,8 @@ class Trainer:
         """The segment of ``episode`` from higher-level step ``start`` with these L subgoals, achieved
         goals (L, k + 1, G), physics states (L, k + 1, Q) and behaviour log-probabilities (L,)."""
         length = len(subgoals)
+        steps = slice(start * self.k, (start + length) * self.k)  # dpo-flat: every primitive step's state and action
+        states, actions = (episode.state[steps], episode.action[steps]) if self.acts else (None, None)
         return Segment(
             env=self.config.env,
             episode=self.episodes,
@@ -507,6 +539,8 @@ class Trainer:
             step_rewards=self.task.progress(self.env, achieved).astype(np.float32),  # env holds this maze and goal
             context=episode.context,
             behaviour_logp=None if self.config.algo == "hier" else behaviour_logp,
+            states=None if states is None else states.reshape(length, self.k, -1),
+            actions=None if actions is None else actions.reshape(length, self.k, -1),
         )
 
     def select_queries(self, pairs: list[tuple[Segment, Segment]]) -> list[tuple[Segment, Segment]]:
@@ -642,6 +676,8 @@ class Trainer:
     def lower_update(self) -> dict[str, float]:
         """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18)."""
         losses: dict[str, float] = {}
+        if self.acts:  # dpo-flat has no SAC primitive: its π learns from labels alone
+            return losses
         for _ in range(self.config.n_batches):
             self.poll_labels()
             demo = None if self.demo_buffer is None else self.demo_buffer.sample(self.config.lower.demo_batch_size, self.rng)
@@ -665,6 +701,8 @@ class Trainer:
         and with the same sign convention as ``dipper-feasible``, −λΔV). No gradient either way:
         eq. 15 uses V as a constant weight."""
         with torch.no_grad():
+            if self.acts:  # dpo-flat: λ = 0, no primitive to ask
+                return torch.zeros(len(flat_obs))
             if self.random_value is not None:
                 return self.random_value(flat_obs, subgoals)
             return self.lower.value(flat_obs, subgoals)
@@ -723,6 +761,8 @@ class Trainer:
             terms["feasibility"] = feasibility_loss(self.lower.value(f["flat_obs"], resampled), self.lam)
         if self.anchor_policy is not None:  # the anchor's parameters take no gradient
             terms["kl"] = self.config.dpo_kl * self.policy.kl(self.anchor_policy, f["inputs"], f["anchor"]).mean()
+        elif self.acts and self.config.dpo_kl > 0:  # dpo-flat: eq. 5's KL to the uniform reference, −H(π) + const
+            terms["kl"] = self.config.dpo_kl * self.policy.kl_to_uniform(f["inputs"]).mean()
         params = list(self.policy.parameters())
         grads = {name: torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
                  for name, term in terms.items()}
@@ -740,7 +780,8 @@ class Trainer:
                     target.lerp_(source, self.config.dpo_anchor_tau)
         with torch.no_grad():
             subgoal = self.policy.sample(f["inputs"], f["anchor"], deterministic=True)
-            stats["policy_value"] = float(self.lower.value(f["flat_obs"], subgoal.reshape(-1, subgoal.shape[-1])).mean())
+            stats["policy_value"] = float("nan") if self.acts else float(
+                self.lower.value(f["flat_obs"], subgoal.reshape(-1, subgoal.shape[-1])).mean())
         stats["log_std"] = float(log_std.detach().mean())
         stats["higher_loss"] = sum(stats[f"{name}_loss"] for name in terms)
         stats["strict_share"] = self.preferences.strict_share()
@@ -839,14 +880,16 @@ class Trainer:
         episode = self.twin_rollout(obs)
         self.env_steps += len(episode.action) + self.k * len(episode.branches)
 
-        self.lower_buffer.store_episode(episode.context, episode.state, episode.achieved,
-                                        np.repeat(episode.subgoals, self.k, axis=0), episode.action)
-        sample = self.lower_buffer.sample(len(episode.action), self.rng)
-        self.lower.update_normalizers(sample.obs, sample.goal)
-        steps = self.higher_steps
-        context = np.broadcast_to(episode.context, (steps, episode.context.shape[0]))
-        goals = np.broadcast_to(episode.desired_goal, (steps, episode.desired_goal.shape[0]))
-        self.higher_normalizer.update(np.concatenate([episode.state[:: self.k][:steps], context, goals], 1))
+        if not self.acts:  # dpo-flat has no primitive to replay for
+            self.lower_buffer.store_episode(episode.context, episode.state, episode.achieved,
+                                            np.repeat(episode.subgoals, self.k, axis=0), episode.action)
+            sample = self.lower_buffer.sample(len(episode.action), self.rng)
+            self.lower.update_normalizers(sample.obs, sample.goal)
+        # the policy's inputs where it decides: every k-th state (dpo-flat: every state it acted in)
+        states = episode.state[:-1] if self.acts else episode.state[:: self.k][: self.higher_steps]
+        context = np.broadcast_to(episode.context, (len(states), episode.context.shape[0]))
+        goals = np.broadcast_to(episode.desired_goal, (len(states), episode.desired_goal.shape[0]))
+        self.higher_normalizer.update(np.concatenate([states, context, goals], 1))
         if self.config.algo == "hier":  # higher-level transitions, one per subgoal, relabelled by HER too
             self.higher_buffer.store_episode(episode.context, episode.state[:: self.k], episode.achieved[:: self.k],
                                              goals, episode.higher_actions)
