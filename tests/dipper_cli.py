@@ -12,8 +12,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def small_flags(buffer_episodes: int = 20, segment_length: int = 3, demo: bool = False) -> list[str]:
     """`dipper train` flags for a tiny run: one 32-unit layer per network, a feedback round, an
-    evaluation and a checkpoint every episode or two; ``demo`` adds the imitation batch size and
-    two SAC steps per episode (the tasks with a demonstration)."""
+    evaluation and a checkpoint every episode or two, 10 SAC steps per episode; ``demo`` adds the
+    imitation batch size and takes two SAC steps per episode (the tasks with a demonstration)."""
     flags = [
         "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32",
         "--lower.buffer-episodes", str(buffer_episodes),
@@ -21,8 +21,7 @@ def small_flags(buffer_episodes: int = 20, segment_length: int = 3, demo: bool =
         "--segment-length", str(segment_length), "--feedback-every", "1", "--pairs-per-feedback", "2",
         "--eval-every", "2", "--eval-episodes", "1", "--log-every", "1", "--checkpoint-every", "1", "--torch-threads", "1",
     ]
-    if demo:
-        flags += ["--lower.demo-batch-size", "16", "--n-batches", "2"]
+    flags += ["--lower.demo-batch-size", "16", "--n-batches", "2"] if demo else ["--n-batches", "10"]
     return flags
 
 

@@ -228,12 +228,13 @@ def test_serve_refuses_a_negative_undo_window(tmp_path):
     assert "--undo-seconds" in result.stderr and "got -1" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat"])
+@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat", "hac"])
 def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
     """`dipper train --algo flat|dipper-random|dpo-flat` then `dipper eval`: flat stores no pair or
     label and takes no DPO step (held-out accuracy NaN); dipper-random learns from its labels like
     DIPPER; dpo-flat learns from its labels and takes no SAC step (it has no primitive), and its
-    stored segments carry the primitive actions its policy chose."""
+    stored segments carry the primitive actions its policy chose; hac's pairs are labelled (the
+    same pair flow as HIER's) but it takes no DPO step, and its penalties are in the replay file."""
     from dipper_cli import train_then_eval
 
     run_dir = tmp_path / algo
@@ -254,7 +255,10 @@ def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
         assert pairs == 0 and int(row["labels"]) == 0 and int(row["dpo_updates"]) == 0
         assert row["held_out_accuracy"] == "nan"
     else:
-        assert pairs == 5 and int(row["labels"]) == 5 and int(row["dpo_updates"]) > 0
+        assert pairs == 5 and int(row["labels"]) == 5 and (int(row["dpo_updates"]) > 0) == (algo != "hac")
+    if algo == "hac":
+        with np.load(run_dir / "replay.npz") as replay:
+            assert replay["penalties.obs"].shape[0] > 0 and replay["higher.action"].shape[0] == 2
 
 
 RECIPE = {"higher_arch": "plan", "pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,

@@ -339,3 +339,20 @@ def test_her_window_keeps_future_goals_within_the_window():
                         np.zeros((horizon, 1), np.float32))
     sample = whole.sample(4000, np.random.default_rng(0))
     assert (sample.goal[:, 0] - sample.obs[:, 0]).max() > window
+
+
+def test_a_terminal_transition_is_not_bootstrapped():
+    """``Transition.done`` (HAC's penalty): the critic learns Q = r for a done transition, while the same
+    transitions without ``done`` bootstrap from the next state and fall below r."""
+    rng = np.random.default_rng(0)
+    obs, goal, action = (rng.normal(size=(64, n)).astype(np.float32) for n in (4, 2, 2))
+    action = np.tanh(action)
+    reward = np.full(64, -15.0, np.float32)
+    q = {}
+    for done in (np.ones(64, np.float32), None):
+        sac = GoalSAC(4, 2, 2, SACConfig(hidden=32, layers=2, batch_size=64, lr_critic=3e-3), seed=0)
+        for _ in range(300):
+            losses = sac.update(Transition(obs, goal, action, reward, obs, done))
+        q["done" if done is not None else "bootstrap"] = losses["q_mean"]
+    assert abs(q["done"] + 15.0) < 1.5
+    assert q["bootstrap"] < -20.0

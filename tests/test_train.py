@@ -233,6 +233,35 @@ def test_hier_relabelled_actions_keep_their_subgoal(tmp_path):
     trainer.store.close()
 
 
+def test_hac_stores_hindsight_actions_and_penalises_missed_tests(tmp_path):
+    """HAC (Levy et al. 2019): each higher-level transition's action is the subgoal the primitive
+    reached (hindsight action), and every tested subgoal the primitive missed becomes a penalty
+    transition (s, proposed action, g*) with reward −k and no bootstrap, mixed into SAC's batches."""
+    trainer = Trainer(tiny("hac", tmp_path, hac_test_share=1.0), Store.for_run(tmp_path))
+    episode = trainer.train_episode()
+    k, steps = trainer.k, trainer.higher_steps
+    before, reached = episode.achieved[::k][:steps], episode.achieved[k::k][:steps]
+    stored = trainer.higher_buffer.action[0]
+    np.testing.assert_allclose(trainer.hier_subgoal(stored, before),
+                               np.clip(reached, trainer.subgoal_low, trainer.subgoal_high), atol=1e-5)
+    assert not np.allclose(stored, episode.higher_actions)  # the untrained primitive reaches other points
+    gaps = np.linalg.norm(reached - episode.subgoals, axis=-1)
+    missed = np.flatnonzero(gaps > trainer.config.lower.distance_threshold)
+    assert episode.missed_tests == missed.tolist() and len(missed) > 0  # every subgoal was tested
+    assert len(trainer.penalties) == len(missed)
+    np.testing.assert_array_equal(trainer.penalties.action[: len(missed)], episode.higher_actions[missed])
+    np.testing.assert_array_equal(trainer.penalties.goal[: len(missed)], np.repeat(episode.desired_goal[None], len(missed), 0))
+    batch = trainer.penalties.sample(4, trainer.rng)
+    assert np.all(batch.reward == -k) and np.all(batch.done == 1)
+    mixed = trainer.higher_batch(512)
+    assert len(mixed.reward) == 512 and 0 < mixed.done.sum() < 512  # penalties in proportion to their share
+    trainer.store.close()
+
+    untested = Trainer(tiny("hac", tmp_path / "untested", hac_test_share=0.0), Store.for_run(tmp_path / "untested"))
+    assert untested.train_episode().missed_tests == [] and len(untested.penalties) == 0
+    untested.store.close()
+
+
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_twins_share_the_primitives_exploration_noise(tmp_path, noise, monkeypatch):
     """With --twin-noise common, the two rollouts of a twin differ only through π_U's subgoals: with

@@ -10,8 +10,11 @@ from trainer.sac_config import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
-ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "oracle", "flat",
+ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "hac", "oracle", "flat",
          "dpo-flat")
+SAC_HIGHER = ("hier", "hac")
+"""The algos whose higher level is a goal-conditioned SAC on the environment's sparse reward, with its
+own hindsight replay: HIER, and HAC (Levy et al. 2019: + hindsight actions and subgoal testing)."""
 LABEL_LEARNERS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "dpo-flat")
 """The algos whose policy learns from labels (DPO, eq. 15): π_U over subgoals, or dpo-flat's π over
 primitive actions; hier, oracle and flat learn nothing from them (held-out accuracy NaN, no DPO
@@ -53,7 +56,10 @@ class TrainConfig:
     fixed random value function V_rand in place of the primitive's V_L^k: a never-trained network
     of the lower critic's width and depth on (s, g), drawn from --seed, squashed into V_L^k's range
     [−1/(1−γ), 0] as −σ(raw)/(1−γ), saved in the checkpoint; Fig. 5's random reference), hier (SAC on the environment
-    reward), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
+    reward), hac (Hierarchical Actor-Critic, Levy et al. 2019: hier's two SAC levels with hindsight action
+    transitions, the subgoal replaced by the goal the primitive reached, and subgoal testing: with
+    probability --hac-test-share a subgoal is chased without exploration noise, and if the primitive
+    misses it the higher level gets a terminal transition with reward −k; no labels), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
     path, to measure the primitive alone), flat (no higher level: single-level goal-conditioned
     SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
     task's demonstration and imitation term where it has one; no pairs, labels or DPO) or dpo-flat
@@ -181,6 +187,9 @@ class TrainConfig:
     widened π_U from log σ −1.5 to +0.35 within 20 labels and eval success fell to 0 (maze pilot)"""
     dpo_anchor_tau: float = 0.01
     """EMA rate of π_anchor's parameters per DPO step"""
+    hac_test_share: float = 0.3
+    """--algo hac: share of subgoals that are tested (chased without the primitive's exploration noise,
+    a miss penalised by −k at the higher level); Levy et al. (2019) use 0.3"""
     holdout_share: float = 0.1
     """share of labelled pairs kept out of DPO to measure π_U's implied-preference accuracy (their
     segments are in no training pair)"""
@@ -217,6 +226,8 @@ class TrainConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if not 0 <= self.label_smoothing < 0.5:
             raise ConfigError(f"--label-smoothing must be in [0, 0.5); got {self.label_smoothing}")
+        if not 0 <= self.hac_test_share <= 1:
+            raise ConfigError(f"--hac-test-share must be in [0, 1]; got {self.hac_test_share}")
         if not 0 <= self.holdout_share < 1:
             raise ConfigError(f"--holdout-share must be in [0, 1); got {self.holdout_share}")
         if not 0 < self.dpo_anchor_tau <= 1:

@@ -41,6 +41,9 @@ class Transition(NamedTuple):
     """(B,) sparse reward: 0 if achieved_{t+1} is within the threshold of goal, else -1."""
     next_obs: np.ndarray
     """(B, S + C) observation at t + 1."""
+    done: np.ndarray | None = None
+    """(B,) 1 where the transition ends the return (no bootstrap from t + 1: HAC's subgoal-testing
+    penalty); None: none does."""
 
 
 def goal_reward(achieved: np.ndarray, goal: np.ndarray, distance_threshold: float) -> np.ndarray:
@@ -102,7 +105,44 @@ class Normalizer:
         self._refresh()
 
 
-class HERBuffer:
+class Ring:
+    """A ring of ``capacity`` rows in the arrays named by ``_ARRAYS`` (first axis), written at ``pos``;
+    its checkpoint holds only the rows filled."""
+
+    _ARRAYS: tuple[str, ...] = ()
+    capacity: int
+    pos: int
+    full: bool
+
+    def __len__(self) -> int:
+        """Number of rows stored."""
+        return self.capacity if self.full else self.pos
+
+    def _advance(self) -> None:
+        self.pos = (self.pos + 1) % self.capacity
+        self.full = self.full or self.pos == 0
+
+    def state_dict(self) -> dict[str, Any]:
+        """The stored rows only (not the empty capacity), for checkpoints.
+
+        The arrays are views, not copies (a full A.2.1 buffer is 0.5 GB): write them out before
+        the buffer changes, e.g. with ``np.savez``, which streams them to disk.
+        """
+        filled = len(self)
+        return {"pos": self.pos, "full": self.full, **{name: getattr(self, name)[:filled] for name in self._ARRAYS}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        first = self._ARRAYS[0]
+        filled = len(state[first])
+        if filled > self.capacity or any(state[n].shape[1:] != getattr(self, n).shape[1:] for n in self._ARRAYS):
+            raise ValueError(f"saved {type(self).__name__} of shape {state[first].shape} does not fit "
+                             f"{getattr(self, first).shape}")
+        for name in self._ARRAYS:
+            getattr(self, name)[:filled] = state[name]
+        self.pos, self.full = int(state["pos"]), bool(state["full"])
+
+
+class HERBuffer(Ring):
     """Episode ring buffer with HER 'future' relabelling.
 
     Storage is per episode so that the constant part of the observation (the maze's 110 cells)
@@ -124,7 +164,8 @@ class HERBuffer:
         distance_threshold: float = 0.05,
         future_window: int = 0,
     ):
-        self.n_episodes, self.horizon = n_episodes, horizon
+        self.n_episodes = self.capacity = n_episodes
+        self.horizon = horizon
         self.future_window = future_window  # 0: 'future' goals up to the episode's end
         self.future_p = 1.0 - 1.0 / (1.0 + replay_k)
         self.distance_threshold = distance_threshold
@@ -136,10 +177,6 @@ class HERBuffer:
         self.pos = 0
         self.full = False
 
-    def __len__(self) -> int:
-        """Number of episodes stored."""
-        return self.n_episodes if self.full else self.pos
-
     def store_episode(
         self, context: np.ndarray, state: np.ndarray, achieved: np.ndarray, goal: np.ndarray, action: np.ndarray
     ) -> None:
@@ -150,8 +187,7 @@ class HERBuffer:
         i = self.pos
         self.context[i], self.state[i], self.achieved[i] = context, state, achieved
         self.goal[i], self.action[i] = goal, action
-        self.pos = (i + 1) % self.n_episodes
-        self.full = self.full or self.pos == 0
+        self._advance()
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Transition:
         """Uniform transitions; with probability future_p the goal becomes a later achieved goal."""
@@ -173,24 +209,43 @@ class HERBuffer:
         next_obs = np.concatenate([self.state[ep, t + 1], context], axis=1)
         return Transition(obs, goal, self.action[ep, t], reward, next_obs)
 
-    _ARRAYS = ("context", "state", "achieved", "goal", "action")
+    _ARRAYS = ("state", "context", "achieved", "goal", "action")
 
-    def state_dict(self) -> dict[str, Any]:
-        """The stored episodes only (not the empty capacity), for checkpoints.
 
-        The arrays are views, not copies (a full A.2.1 buffer is 0.5 GB): write them out before
-        the buffer changes, e.g. with ``np.savez``, which streams them to disk.
-        """
-        filled = len(self)
-        return {"pos": self.pos, "full": self.full, **{name: getattr(self, name)[:filled] for name in self._ARRAYS}}
+class PenaltyBuffer(Ring):
+    """HAC's subgoal-testing penalties (Levy et al. 2019): transitions (s, a, g) whose subgoal a was
+    tested and missed, each with reward ``penalty`` and no bootstrap (``Transition.done``), kept for
+    the goal g they were proposed for (never relabelled). A ring of ``capacity`` transitions."""
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        filled = len(state["state"])
-        if filled > self.n_episodes or state["state"].shape[1:] != self.state.shape[1:]:
-            raise ValueError(f"saved buffer of shape {state['state'].shape} does not fit {self.state.shape}")
-        for name in self._ARRAYS:
-            getattr(self, name)[:filled] = state[name]
-        self.pos, self.full = int(state["pos"]), bool(state["full"])
+    def __init__(self, capacity: int, obs_dim: int, goal_dim: int, action_dim: int, penalty: float):
+        self.capacity, self.penalty = capacity, penalty
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.goal = np.zeros((capacity, goal_dim), np.float32)
+        self.action = np.zeros((capacity, action_dim), np.float32)
+        self.pos = 0
+        self.full = False
+
+    def add(self, obs: np.ndarray, goal: np.ndarray, action: np.ndarray) -> None:
+        """Penalties (N, S + C), (N, G), (N, A)."""
+        for row in zip(obs, goal, action):
+            self.obs[self.pos], self.goal[self.pos], self.action[self.pos] = row
+            self._advance()
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Transition:
+        i = rng.integers(0, len(self), batch_size)
+        return Transition(self.obs[i], self.goal[i], self.action[i], np.full(batch_size, self.penalty, np.float32),
+                          self.obs[i], np.ones(batch_size, np.float32))
+
+    _ARRAYS = ("obs", "goal", "action")
+
+
+def mix(first: Transition, second: Transition) -> Transition:
+    """One batch of two (``done`` zeros where one of them has none)."""
+    def done(batch: Transition) -> np.ndarray:
+        return np.zeros(len(batch.reward), np.float32) if batch.done is None else batch.done
+
+    return Transition(*(np.concatenate(parts) for parts in zip(first[:5], second[:5])),
+                      np.concatenate([done(first), done(second)]))
 
 
 class EnsembleMLP(nn.Module):
@@ -428,7 +483,10 @@ class GoalSAC:
         with torch.no_grad():
             next_action, next_log_prob = self._sample(x_next)
             next_q = ensemble_min(self.critic_target, x_next, next_action)
-            target = (reward + c.gamma * (next_q - c.alpha * next_log_prob)).clamp(-1.0 / (1.0 - c.gamma), 0.0)
+            bootstrap = c.gamma * (next_q - c.alpha * next_log_prob)
+            if batch.done is not None:
+                bootstrap = bootstrap * (1.0 - self._tensor(batch.done))
+            target = (reward + bootstrap).clamp(-1.0 / (1.0 - c.gamma), 0.0)
         q = self.critic(x, action).squeeze(-1)
         critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()  # sum of both critics' MSE / 2, as SB3
         self.critic_optimizer.zero_grad(set_to_none=True)

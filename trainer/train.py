@@ -30,6 +30,7 @@ from trainer.config import (
     CONFIG,
     LABEL_LEARNERS,
     PAIRLESS,
+    SAC_HIGHER,
     ConfigError,
     TrainConfig,
     prepare_run_dir,
@@ -39,7 +40,7 @@ from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SharedValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
 from trainer.run_lock import hold_run_dir
-from trainer.sac import GoalSAC, HERBuffer, Normalizer, SACConfig
+from trainer.sac import GoalSAC, HERBuffer, Normalizer, PenaltyBuffer, SACConfig, Transition, mix
 from trainer.tasks import TASKS
 from trainer.status import write_status
 from trainer.teacher import ScriptedTeacher
@@ -85,6 +86,7 @@ class Episode:
     behaviour_logp: np.ndarray  # (H,) log π_U(g_t | s_t, g*) when g_t was drawn (zeros for HIER)
     success: bool
     branches: list[Branch] = dataclasses.field(default_factory=list)  # branch pairing: the other subgoals tried
+    missed_tests: list[int] = dataclasses.field(default_factory=list)  # hac: tested subgoals the primitive missed
 
     def subgoal_distance(self, k: int) -> float:
         """Fig. 3/4 metric: mean ‖g_t − achieved goal k steps later‖."""
@@ -250,10 +252,13 @@ class Trainer:
             self.lower.update_normalizers(sample.obs, sample.goal)
         # higher level: π_U trained by DIPPER (eq. 15), or by SAC for the HIER baseline
         self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
-        if config.algo == "hier":
+        if config.algo in SAC_HIGHER:
             self.higher_sac = GoalSAC(obs_dim, goal_dim, goal_dim, config.lower, seed=config.seed + 1)
             # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
             self.higher_buffer = self._buffer(self.higher_steps, goal_dim, dataclasses.replace(config.lower, her_window=0))
+            # hac: the subgoal-testing penalties, −k (the primitive's k steps, HAC's −H) and no bootstrap
+            self.penalties = PenaltyBuffer(max(1, config.lower.buffer_episodes) * self.higher_steps, obs_dim, goal_dim,
+                                           goal_dim, penalty=-float(self.k)) if config.algo == "hac" else None
         else:
             # dpo-flat: one π(a | s, g*) over the primitive's action box instead of π_U over subgoals
             box = (-np.ones(action_dim, np.float32), np.ones(action_dim, np.float32)) if self.acts else None
@@ -363,6 +368,13 @@ class Trainer:
         base = achieved if self.config.subgoal_anchor == "state" else self.subgoal_low + half
         return np.clip(base + action * half, self.subgoal_low, self.subgoal_high).astype(np.float32)
 
+    def hier_action(self, subgoal: np.ndarray, achieved: np.ndarray) -> np.ndarray:
+        """The SAC action in [-1, 1] whose ``hier_subgoal`` is ``subgoal`` (clipped to the box): HAC's
+        hindsight action, the subgoal replaced by the goal the primitive reached."""
+        half = (self.subgoal_high - self.subgoal_low) / 2
+        base = achieved if self.config.subgoal_anchor == "state" else self.subgoal_low + half
+        return np.clip((subgoal - base) / half, -1.0, 1.0).astype(np.float32)
+
     def propose_subgoal(self, obs: dict[str, np.ndarray], explore: bool, env=None,
                         widen: float = 0.0, near: int = 0) -> tuple[np.ndarray, np.ndarray, float]:
         """g_t ~ π_U(·|s_t, g*): the subgoal, HIER's SAC action in [-1, 1] and log π_U(g_t) (0 for HIER).
@@ -379,7 +391,7 @@ class Trainer:
         if self.config.algo == "oracle":
             waypoint = self.oracle_subgoal(obs, env or self.env)
             return waypoint, np.zeros_like(waypoint), 0.0
-        if self.config.algo == "hier":
+        if self.config.algo in SAC_HIGHER:
             action = self.higher_sac.act(obs["observation"], goal, explore=explore).astype(np.float32)
             return self.hier_subgoal(action, obs["achieved_goal"]), action, 0.0
         anchor = self.anchor(goal, obs["achieved_goal"])
@@ -464,9 +476,11 @@ class Trainer:
         context = obs["observation"][self.state_dim :].copy()
         states, achieved, actions, replay = [obs["observation"][: self.state_dim]], [obs["achieved_goal"]], [], []
         replay.append(unwrapped.get_replay_state())
-        subgoals, higher_actions, logps, branches = [], [], [], []
+        subgoals, higher_actions, logps, branches, missed = [], [], [], [], []
         info = {"is_success": False}
         for step in range(self.higher_steps):
+            # hac's subgoal testing: this subgoal is chased without the primitive's exploration noise
+            tested = explore and self.config.algo == "hac" and self.rng.random() < self.config.hac_test_share
             explore_here = explore and (explore_subgoals is None or step in explore_subgoals)
             noise_seed = None
             subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here, env=env)
@@ -482,7 +496,9 @@ class Trainer:
             logps.append(logp)
             self.poll_labels()
             with self.noise(noise_seed):
-                obs, info, trace = self.chase(env, obs, subgoal, explore)
+                obs, info, trace = self.chase(env, obs, subgoal, explore and not tested)
+            if tested and np.linalg.norm(obs["achieved_goal"] - subgoal) > self.config.lower.distance_threshold:
+                missed.append(step)
             for state, reached, action, physics in trace:
                 states.append(state)
                 achieved.append(reached)
@@ -500,6 +516,7 @@ class Trainer:
             behaviour_logp=np.asarray(logps, np.float32),
             success=bool(info["is_success"]),
             branches=branches,
+            missed_tests=missed,
         )
 
     # -- preference data --------------------------------------------------------------------------
@@ -538,7 +555,7 @@ class Trainer:
             replay_states=replay_states,
             step_rewards=self.task.progress(self.env, achieved).astype(np.float32),  # env holds this maze and goal
             context=episode.context,
-            behaviour_logp=None if self.config.algo == "hier" else behaviour_logp,
+            behaviour_logp=None if self.config.algo in SAC_HIGHER else behaviour_logp,
             states=None if states is None else states.reshape(length, self.k, -1),
             actions=None if actions is None else actions.reshape(length, self.k, -1),
         )
@@ -797,10 +814,10 @@ class Trainer:
         At most ``higher_updates`` DPO steps per episode, and (``dpo_steps_per_label`` > 0) only as
         many as the labels read so far pay for: with no new labels the higher level stops moving.
         """
-        if self.config.algo == "hier":
+        if self.config.algo in SAC_HIGHER:
             losses: dict[str, float] = {}
             for _ in range(self.config.higher_updates):
-                losses = self.higher_sac.update(self.higher_buffer.sample(self.config.lower.batch_size, self.rng))
+                losses = self.higher_sac.update(self.higher_batch(self.config.lower.batch_size))
             return {f"higher_{name}": value for name, value in losses.items()}
         if len(self.preferences) == 0 or not self.learns_from_labels:
             return {}
@@ -810,6 +827,16 @@ class Trainer:
         for _ in range(steps):
             self.last_dpo = self.dpo_step()
         return {"higher_loss": self.last_dpo["higher_loss"]} if steps else {}
+
+    def higher_batch(self, size: int) -> Transition:
+        """HIER's and HAC's higher-level SAC batch: hindsight-relabelled transitions, and for hac its
+        subgoal-testing penalties in proportion to their share of all higher-level transitions (one
+        replay, as HAC keeps them)."""
+        penalties = len(self.penalties) if self.config.algo == "hac" else 0
+        share = penalties / (penalties + len(self.higher_buffer) * self.higher_steps)
+        tested = int(self.rng.binomial(size, share)) if penalties else 0
+        batch = self.higher_buffer.sample(size - tested, self.rng)
+        return mix(batch, self.penalties.sample(tested, self.rng)) if tested else batch
 
     def reset_env(self) -> dict:
         """The next training reset: with same-start pairing, each reset seed is used twice in a row
@@ -890,9 +917,17 @@ class Trainer:
         context = np.broadcast_to(episode.context, (len(states), episode.context.shape[0]))
         goals = np.broadcast_to(episode.desired_goal, (len(states), episode.desired_goal.shape[0]))
         self.higher_normalizer.update(np.concatenate([states, context, goals], 1))
-        if self.config.algo == "hier":  # higher-level transitions, one per subgoal, relabelled by HER too
+        if self.config.algo in SAC_HIGHER:  # higher-level transitions, one per subgoal, relabelled by HER too
+            higher_actions = episode.higher_actions
+            if self.config.algo == "hac":  # hindsight action transitions: the subgoal the primitive reached
+                steps = self.higher_steps
+                reached, before = episode.achieved[self.k :: self.k][:steps], episode.achieved[:: self.k][:steps]
+                higher_actions = self.hier_action(reached, before)
+                tested = episode.missed_tests
+                obs = np.concatenate([episode.state[:: self.k][tested], context[tested]], 1)
+                self.penalties.add(obs, goals[tested], episode.higher_actions[tested])
             self.higher_buffer.store_episode(episode.context, episode.state[:: self.k], episode.achieved[:: self.k],
-                                             goals, episode.higher_actions)
+                                             goals, higher_actions)
             sample = self.higher_buffer.sample(self.higher_steps, self.rng)
             self.higher_sac.update_normalizers(sample.obs, sample.goal)
 
@@ -930,7 +965,7 @@ class Trainer:
             "higher_normalizer": self.higher_normalizer.state_dict(),
             "rng": self.rng.bit_generator.state,
         }
-        if self.config.algo == "hier":
+        if self.config.algo in SAC_HIGHER:
             state["higher_sac"] = self.higher_sac.state_dict()
         else:
             state["policy"] = self.policy.state_dict()
@@ -947,7 +982,7 @@ class Trainer:
         self.lower.load_state_dict(state["lower"])
         self.higher_normalizer.load_state_dict(state["higher_normalizer"])
         self.rng.bit_generator.state = state["rng"]
-        if self.config.algo == "hier":
+        if self.config.algo in SAC_HIGHER:
             self.higher_sac.load_state_dict(state["higher_sac"])
         else:
             self.policy.load_state_dict(state["policy"])
@@ -959,8 +994,11 @@ class Trainer:
         self.ingest_labels()  # every stored label, so the DPO dataset is whole again
         self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
 
-    def buffers(self) -> dict[str, HERBuffer]:
-        return {"lower": self.lower_buffer, **({"higher": self.higher_buffer} if self.config.algo == "hier" else {})}
+    def buffers(self) -> dict[str, HERBuffer | PenaltyBuffer]:
+        higher = {"higher": self.higher_buffer} if self.config.algo in SAC_HIGHER else {}
+        if self.config.algo == "hac":
+            higher["penalties"] = self.penalties
+        return {"lower": self.lower_buffer, **higher}
 
     def save(self, run_dir: Path) -> None:
         """Write the buffers, then the checkpoint; each file is replaced whole, never half-written."""
