@@ -228,13 +228,14 @@ def test_serve_refuses_a_negative_undo_window(tmp_path):
     assert "--undo-seconds" in result.stderr and "got -1" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat", "hac"])
+@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat", "hac", "dac"])
 def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
     """`dipper train --algo flat|dipper-random|dpo-flat` then `dipper eval`: flat stores no pair or
     label and takes no DPO step (held-out accuracy NaN); dipper-random learns from its labels like
     DIPPER; dpo-flat learns from its labels and takes no SAC step (it has no primitive), and its
     stored segments carry the primitive actions its policy chose; hac's pairs are labelled (the
-    same pair flow as HIER's) but it takes no DPO step, and its penalties are in the replay file."""
+    same pair flow as HIER's) but it takes no DPO step, and its penalties are in the replay file;
+    dac, like flat, forms no pairs, and its discriminator is in the checkpoint."""
     from dipper_cli import train_then_eval
 
     run_dir = tmp_path / algo
@@ -251,11 +252,15 @@ def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
         segment = store.segment(1)
         store.close()
         assert segment.actions.shape[:2] == (segment.num_steps, 15) and np.abs(segment.actions).max() <= 1
-    if algo == "flat":
+    if algo in ("flat", "dac"):
         assert pairs == 0 and int(row["labels"]) == 0 and int(row["dpo_updates"]) == 0
         assert row["held_out_accuracy"] == "nan"
     else:
         assert pairs == 5 and int(row["labels"]) == 5 and (int(row["dpo_updates"]) > 0) == (algo != "hac")
+    if algo == "dac":
+        import torch
+
+        assert "discriminator" in torch.load(run_dir / "checkpoint.pt", weights_only=False)
     if algo == "hac":
         with np.load(run_dir / "replay.npz") as replay:
             assert replay["penalties.obs"].shape[0] > 0 and replay["higher.action"].shape[0] == 2

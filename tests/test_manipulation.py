@@ -156,7 +156,7 @@ def test_dipper_demo_writes_the_demonstration_and_refuses_bad_input(tmp_path):
     assert report == {"env": "push", "seed": 2, "out": str(out), "steps": 49, "success": True}
     demo = Demonstration.load(out)
     np.testing.assert_array_equal(demo.action, record_demo("push", 2).action)
-    for args, message in ((["--env", "maze"], "no scripted demonstration"), (["--env", "moon"], "one of: push"),
+    for args, message in ((["--env", "moon"], "no scripted demonstration; use --env with one of: maze, push"),
                           (["--env", "push", "--seed", "-1"], "--seed must be >= 0")):
         bad = dipper("demo", *args, "--out", str(tmp_path / "bad.npz"))
         assert bad.returncode == 2 and message in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -357,3 +357,17 @@ def test_waypoint_walks_a_shortest_path_toward_the_goal():
     near = tuple(np.argwhere(steps == 2)[0])
     np.testing.assert_allclose(maze.waypoint(np.array([*maze.cell_center(near), 0.425]), 3), maze.goal)
     env.close()
+
+
+def test_the_maze_controller_follows_the_shortest_path_to_the_goal(env):
+    """``demo_action`` (``--algo dac``'s demonstration): from every seed tried it reaches the goal, and it
+    never takes more env steps than 3 per BFS step of the start's cell plus the last cell's settling."""
+    from trainer.demos import record_demo
+
+    for seed in range(4):
+        demo = record_demo("maze", seed)
+        distance = np.linalg.norm(demo.achieved - demo.desired_goal, axis=-1)
+        first = int(np.argmax(distance <= 0.05))
+        env.reset(seed=seed)
+        start_steps = env.goal_steps()[tuple(env.point_cell(demo.achieved[0]))]
+        assert demo.success and distance[first] <= 0.05 and 0 < first <= 3 * start_steps + 5

@@ -262,6 +262,28 @@ def test_hac_stores_hindsight_actions_and_penalises_missed_tests(tmp_path):
     untested.store.close()
 
 
+def test_dac_discriminator_tells_the_demonstration_from_replay_and_rewards_it(tmp_path):
+    """DAC: D learns to separate the maze's scripted demonstration from the untrained agent's replay;
+    its reward log D − log(1 − D) is then positive on demonstration transitions and negative on the
+    agent's, and it is what SAC's batch carries in place of the environment's reward."""
+    trainer = Trainer(tiny("dac", tmp_path, n_batches=0), Store.for_run(tmp_path))
+    assert trainer.demo is not None and trainer.demo.success and len(trainer.lower_buffer) == 0  # D's, not SAC's replay
+    for _ in range(2):
+        trainer.train_episode()
+    assert trainer.store.counts()["pairs"] == 0
+    for _ in range(150):
+        batch = trainer.lower_buffer.sample(64, trainer.rng)
+        relabelled, stats = trainer.discriminator_step(batch)
+    expected = trainer.discriminator(trainer.lower.transition_inputs(batch)).detach().clamp(-10, 10).numpy()
+    np.testing.assert_allclose(relabelled.reward, expected, atol=1e-5)
+    demo = trainer.lower.transition_inputs(trainer.demo_buffer.sample(256, trainer.rng))
+    agent = trainer.lower.transition_inputs(trainer.lower_buffer.sample(256, trainer.rng))
+    demo_reward, agent_reward = trainer.discriminator.reward(demo), trainer.discriminator.reward(agent)
+    assert float((demo_reward > 0).float().mean()) > 0.9 and float((agent_reward < 0).float().mean()) > 0.9
+    assert stats["discriminator_expert_accuracy"] > 0.9 and stats["discriminator_agent_accuracy"] > 0.9
+    trainer.store.close()
+
+
 @pytest.mark.parametrize("noise", ["common", "independent"])
 def test_twins_share_the_primitives_exploration_noise(tmp_path, noise, monkeypatch):
     """With --twin-noise common, the two rollouts of a twin differ only through π_U's subgoals: with

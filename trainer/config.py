@@ -11,7 +11,7 @@ from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
 ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "hac", "oracle", "flat",
-         "dpo-flat")
+         "dpo-flat", "dac")
 SAC_HIGHER = ("hier", "hac")
 """The algos whose higher level is a goal-conditioned SAC on the environment's sparse reward, with its
 own hindsight replay: HIER, and HAC (Levy et al. 2019: + hindsight actions and subgoal testing)."""
@@ -22,7 +22,7 @@ step, no branches or one-step twin exploration)."""
 ACTION_LEARNERS = ("dpo-flat",)
 """The algos whose DPO policy chooses primitive actions, not subgoals (§5's DPO-FLAT): no higher level,
 no SAC primitive; its segments carry every primitive step's state and action."""
-PAIRLESS = ("flat",)
+PAIRLESS = ("flat", "dac")
 """The algos that form no preference pairs at all (no higher level a label could speak of): no
 twins, no branches, no segments, pairs or labels in the store."""
 ANCHORS = ("goal", "state", "none")
@@ -66,7 +66,9 @@ class TrainConfig:
     (§5's DPO-FLAT: one tanh-Gaussian policy π(a | s, g*) over primitive actions, trained only by
     DPO on labels of primitive-level segments with a uniform reference, so eq. 15's logit is
     α Σ Δlog π and --dpo-kl weighs KL(π ‖ uniform) = −H(π) + const, entropy maximisation; no SAC,
-    no demonstration)"""
+    no demonstration) or dac (Discriminator Actor-Critic, Kostrikov et al. 2018: flat's single-level
+    SAC on the reward of a discriminator between the task's one scripted demonstration, the maze's
+    included, and the agent's replay, with DAC's gradient penalty; no environment reward, no pairs)"""
     teacher: str = "scripted"
     """who labels pairs: scripted (in-process, B-Pref models) or none (labels come from the store)"""
     steps: int = 50_000

@@ -65,8 +65,8 @@ def record_demo(env_name: str, seed: int = DEMO_SEED) -> Demonstration:
     from trainer.tasks import TASKS
 
     task = TASKS.get(env_name)
-    if task is None or not task.demo:
-        with_demo = [name for name, spec in TASKS.items() if spec.demo]
+    if task is None or not task.controller:
+        with_demo = [name for name, spec in TASKS.items() if spec.controller]
         raise ConfigError(f"env {env_name!r} has no scripted demonstration; use --env with one of: {', '.join(with_demo)}")
     env = task.make()
     try:

@@ -394,6 +394,10 @@ class GoalSAC:
         g = self.goal_normalizer.normalize(self._tensor(goal).clamp(-clip, clip))
         return torch.cat([o, g], dim=-1)
 
+    def transition_inputs(self, batch: Transition) -> torch.Tensor:
+        """[normalised s, normalised g, a] of each transition (``trainer.dac.Discriminator``'s input)."""
+        return torch.cat([self._inputs(batch.obs, batch.goal), self._tensor(batch.action)], -1)
+
     def update_normalizers(self, obs: TensorLike, goal: TensorLike) -> None:
         """Add observations and goals (clipped to +-clip_obs, as they will be fed) to the statistics."""
         clip = self.config.clip_obs
@@ -479,14 +483,16 @@ class GoalSAC:
         reward = self._tensor(batch.reward)
 
         # Critic target: y = r + gamma (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s'),
-        # clipped to the return range [-1/(1-gamma), 0] of the sparse -1/0 reward.
+        # clipped to the return range [-1/(1-gamma), 0] of the sparse -1/0 reward (``target_clip``).
         with torch.no_grad():
             next_action, next_log_prob = self._sample(x_next)
             next_q = ensemble_min(self.critic_target, x_next, next_action)
             bootstrap = c.gamma * (next_q - c.alpha * next_log_prob)
             if batch.done is not None:
                 bootstrap = bootstrap * (1.0 - self._tensor(batch.done))
-            target = (reward + bootstrap).clamp(-1.0 / (1.0 - c.gamma), 0.0)
+            target = reward + bootstrap
+            if c.target_clip:
+                target = target.clamp(-1.0 / (1.0 - c.gamma), 0.0)
         q = self.critic(x, action).squeeze(-1)
         critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()  # sum of both critics' MSE / 2, as SB3
         self.critic_optimizer.zero_grad(set_to_none=True)

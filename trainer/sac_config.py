@@ -54,3 +54,6 @@ class SACConfig:
     only for tasks with a demonstration (push, pick and place, kitchen); 0 turns it off."""
     demo_batch_size: int = 128
     """Demonstration transitions (hindsight-relabelled) per gradient step of the imitation term."""
+    target_clip: bool = True
+    """Clamp the critics' targets to the sparse −1/0 reward's return range [−1/(1−γ), 0]; --algo dac
+    turns it off (its discriminator's reward has another range)."""

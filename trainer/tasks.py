@@ -84,6 +84,9 @@ class TaskSpec:
     demo: bool = False
     """whether every algorithm gets one scripted demonstration and the lower level's imitation loss
     (§5: pick and place, push and kitchen; ``trainer.demos``)"""
+    controller: bool = True
+    """whether the env has a scripted controller (``demo_action``) to record a demonstration with: every
+    task; on the maze only ``--algo dac`` uses it"""
 
     @property
     def episode_steps(self) -> int:

@@ -36,6 +36,7 @@ from trainer.config import (
     prepare_run_dir,
     unreadable_checkpoint,
 )
+from trainer.dac import Discriminator
 from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SharedValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
@@ -235,21 +236,30 @@ class Trainer:
         self.subgoal_high = np.asarray(unwrapped.subgoal_high, np.float32)
 
         self.acts = config.algo in ACTION_LEARNERS  # dpo-flat: a DPO policy over actions, no SAC primitive
-        # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1)
-        self.lower = GoalSAC(obs_dim, goal_dim, action_dim, config.lower, seed=config.seed)
+        # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1); dac's on its
+        # discriminator's reward, whose range is not the sparse reward's (no target clamp)
+        lower_config = dataclasses.replace(config.lower, target_clip=False) if config.algo == "dac" else config.lower
+        self.lower = GoalSAC(obs_dim, goal_dim, action_dim, lower_config, seed=config.seed)
         self.lower_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower)
         # §5: push, pick and place and kitchen give every algorithm one scripted demonstration,
         # stored in the replay buffer and imitated by the lower level (GoalSAC.update's Q-filtered
         # behaviour cloning, on the demonstration's own hindsight-relabelled transitions)
-        self.demo = record_demo(config.env) if self.task.demo and not self.acts else None  # dpo-flat learns no SAC to imitate in
+        # (dpo-flat learns no SAC to imitate in; dac imitates by its discriminator alone, on every task)
+        wants_demo = (self.task.demo and not self.acts) or config.algo == "dac"
+        self.demo = record_demo(config.env) if wants_demo else None
         self.demo_buffer: HERBuffer | None = None
         if self.demo is not None:
             self.demo_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower, n_episodes=1)
             goals = np.repeat(self.demo.desired_goal[None], len(self.demo.action), axis=0)
-            for buffer in (self.lower_buffer, self.demo_buffer):
+            for buffer in (self.demo_buffer,) if config.algo == "dac" else (self.lower_buffer, self.demo_buffer):
                 buffer.store_episode(self.demo.context, self.demo.state, self.demo.achieved, goals, self.demo.action)
             sample = self.demo_buffer.sample(len(self.demo.action), self.rng)
             self.lower.update_normalizers(sample.obs, sample.goal)
+        # dac: D(s, g, a) between the demonstration and the replay, its logit SAC's reward (trainer.dac)
+        self.discriminator = Discriminator(obs_dim + goal_dim + action_dim, config.lower.hidden, 2) \
+            if config.algo == "dac" else None
+        if self.discriminator is not None:
+            self.discriminator_optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=config.lower.lr_critic)
         # higher level: π_U trained by DIPPER (eq. 15), or by SAC for the HIER baseline
         self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
         if config.algo in SAC_HIGHER:
@@ -382,10 +392,10 @@ class Trainer:
         within that many maze steps of the gripper; either way its log π_U stays π_U's own.
 
         ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path;
-        ``--algo flat`` and ``dpo-flat`` have no higher level: the primitive (dpo-flat: its π) always
-        chases g* (clipped to the box)."""
+        ``--algo flat``, ``dac`` and ``dpo-flat`` have no higher level: the primitive (dpo-flat: its π)
+        always chases g* (clipped to the box)."""
         goal = obs["desired_goal"]
-        if self.config.algo in ("flat", *ACTION_LEARNERS):
+        if self.config.algo in ("flat", "dac", *ACTION_LEARNERS):
             subgoal = np.clip(goal, self.subgoal_low, self.subgoal_high).astype(np.float32)
             return subgoal, np.zeros_like(subgoal), 0.0
         if self.config.algo == "oracle":
@@ -697,10 +707,32 @@ class Trainer:
             return losses
         for _ in range(self.config.n_batches):
             self.poll_labels()
-            demo = None if self.demo_buffer is None else self.demo_buffer.sample(self.config.lower.demo_batch_size, self.rng)
-            losses = self.lower.update(self.lower_buffer.sample(self.config.lower.batch_size, self.rng), demo)
+            batch = self.lower_buffer.sample(self.config.lower.batch_size, self.rng)
+            if self.discriminator is not None:  # dac: the discriminator's reward, not the environment's
+                batch, stats = self.discriminator_step(batch)
+                losses = {**self.lower.update(batch), **stats}
+            else:
+                demo = None if self.demo_buffer is None else self.demo_buffer.sample(self.config.lower.demo_batch_size, self.rng)
+                losses = self.lower.update(batch, demo)
             self.sac_updates += 1
+        if self.discriminator is not None and self.tb is not None:  # D's figures, once an episode
+            for name, value in losses.items():
+                if name.startswith("discriminator_"):
+                    self.tb.add_scalar(f"dac/{name.removeprefix('discriminator_')}", value, self.sac_updates)
         return {f"lower_{name}": value for name, value in losses.items()}
+
+    def discriminator_step(self, batch: Transition) -> tuple[Transition, dict[str, float]]:
+        """dac: one step of D on a demonstration batch against ``batch`` (same size, same relabelling),
+        and ``batch`` with D's reward log D − log(1 − D) in place of the environment's."""
+        expert = self.demo_buffer.sample(len(batch.reward), self.rng)
+        agent = self.lower.transition_inputs(batch)
+        loss, stats = self.discriminator.loss(self.lower.transition_inputs(expert), agent)
+        self.discriminator_optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.discriminator_optimizer.step()
+        reward = self.discriminator.reward(agent)
+        stats["reward"] = float(reward.mean())
+        return batch._replace(reward=reward.numpy()), {f"discriminator_{k}": v for k, v in stats.items()}
 
     def dpo_allowance(self) -> int:
         """DPO steps the training labels read so far still pay for (``dpo_steps_per_label`` each)."""
@@ -974,6 +1006,9 @@ class Trainer:
                 state["anchor_policy"] = self.anchor_policy.state_dict()
             if self.random_value is not None:
                 state["random_value"] = self.random_value.state_dict()
+        if self.discriminator is not None:
+            state["discriminator"] = self.discriminator.state_dict()
+            state["discriminator_optimizer"] = self.discriminator_optimizer.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -991,6 +1026,9 @@ class Trainer:
                 self.anchor_policy.load_state_dict(state["anchor_policy"])
             if self.random_value is not None:  # the same V_rand the run started with
                 self.random_value.load_state_dict(state["random_value"])
+        if self.discriminator is not None:
+            self.discriminator.load_state_dict(state["discriminator"])
+            self.discriminator_optimizer.load_state_dict(state["discriminator_optimizer"])
         self.ingest_labels()  # every stored label, so the DPO dataset is whole again
         self.env.reset(seed=self.config.seed + 7919 * self.episodes)  # fresh mazes after a resume
 

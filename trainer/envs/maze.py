@@ -441,6 +441,17 @@ class FourRoomMazeEnv(gymnasium.Env):
                        key=lambda rc: steps[rc])
         return np.array([*self.cell_center(cell), GRIPPER_Z])
 
+    def demo_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """A scripted controller along the BFS shortest path (``--algo dac``'s one demonstration; the
+        other algos get none on the maze, as in the paper): head for the centre of the next cell on
+        the path (``waypoint(·, 1)``, the goal once it is that near), a full step where it is more
+        than ``ACTION_SCALE`` away."""
+        grip = np.asarray(obs["achieved_goal"], np.float64)
+        target = self.waypoint(grip, 1)
+        action = np.zeros(4, np.float32)
+        action[:2] = np.clip((target[:2] - grip[:2]) / ACTION_SCALE, -1.0, 1.0)
+        return action
+
     def goal_steps(self) -> np.ndarray:
         """BFS steps from each cell to the goal's cell, ``(H, W)`` int64; -1 at walls/unreached."""
         return self._field().steps.copy()
