@@ -228,21 +228,22 @@ def test_serve_refuses_a_negative_undo_window(tmp_path):
     assert "--undo-seconds" in result.stderr and "got -1" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat", "hac", "dac"])
+@pytest.mark.parametrize("algo", ["flat", "dipper-random", "dpo-flat", "hac", "dac", "raps"])
 def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
     """`dipper train --algo flat|dipper-random|dpo-flat` then `dipper eval`: flat stores no pair or
     label and takes no DPO step (held-out accuracy NaN); dipper-random learns from its labels like
     DIPPER; dpo-flat learns from its labels and takes no SAC step (it has no primitive), and its
     stored segments carry the primitive actions its policy chose; hac's pairs are labelled (the
     same pair flow as HIER's) but it takes no DPO step, and its penalties are in the replay file;
-    dac, like flat, forms no pairs, and its discriminator is in the checkpoint."""
+    dac, like flat, forms no pairs, and its discriminator is in the checkpoint; raps, like hac, takes
+    no DPO step, and no SAC step at the lower level (its primitives are hand-written)."""
     from dipper_cli import train_then_eval
 
     run_dir = tmp_path / algo
     report = train_then_eval("maze", algo, 450, run_dir, SMALL, episodes=1)
     assert report["algo"] == algo and report["env_steps"] == 450 and 0.0 <= report["success_rate"] <= 1.0
     row = metrics(run_dir)[-1]
-    assert int(row["sac_updates"]) == (0 if algo == "dpo-flat" else 20) and row["eval_success_rate"] not in ("", "nan")
+    assert int(row["sac_updates"]) == (0 if algo in ("dpo-flat", "raps") else 20) and row["eval_success_rate"] not in ("", "nan")
     with closing(sqlite3.connect(run_dir / "dipper.db")) as db:
         pairs = db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0]
     if algo == "dpo-flat":
@@ -256,7 +257,7 @@ def test_cheap_baselines_train_and_eval_through_the_cli(algo, tmp_path):
         assert pairs == 0 and int(row["labels"]) == 0 and int(row["dpo_updates"]) == 0
         assert row["held_out_accuracy"] == "nan"
     else:
-        assert pairs == 5 and int(row["labels"]) == 5 and (int(row["dpo_updates"]) > 0) == (algo != "hac")
+        assert pairs == 5 and int(row["labels"]) == 5 and (int(row["dpo_updates"]) > 0) == (algo not in ("hac", "raps"))
     if algo == "dac":
         import torch
 

@@ -148,6 +148,37 @@ def test_the_imitation_term_is_q_filtered():
     assert float(loss) == pytest.approx(float(expected)) and float(loss) > 0
 
 
+def test_the_raps_primitives_reach_and_open_and_close_the_fingers():
+    """``--algo raps`` on pick-and-place: *gripper-reach* ends within 1.5 cm of its point of the subgoal
+    box after k = 7 steps; *gripper-close* closes the fingers and *gripper-open* opens them, and a
+    reach keeps the fingers as the last of those left them."""
+    from trainer.raps import Primitives
+
+    env = TASKS["pick_and_place"].make()
+    obs, _ = env.reset(seed=3)
+    unwrapped = env.unwrapped
+    primitives = Primitives("pick_and_place", unwrapped.subgoal_low, unwrapped.subgoal_high)
+    primitives.reset(env)
+
+    def run(scores, args=(0.0, 0.0, 0.0)):
+        nonlocal obs
+        action = np.array([*scores, *args], np.float32)
+        for _ in range(7):
+            obs, *_ = env.step(primitives.act(env, obs, action))
+        return action
+
+    reach = run((1, 0, 0), (0.3, -0.4, 0.5))
+    assert np.linalg.norm(obs["observation"][:3] - primitives.target(reach, obs)) < 0.015
+    width = unwrapped.finger_width()
+    run((0, 0, 1))  # close
+    closed = unwrapped.finger_width()
+    run((1, 0, 0), (-0.3, 0.2, 0.6))
+    assert closed < width - 0.03 and abs(unwrapped.finger_width() - closed) < 0.005  # a reach keeps them closed
+    run((0, 1, 0))  # open
+    assert unwrapped.finger_width() > closed + 0.03
+    env.close()
+
+
 def test_dipper_demo_writes_the_demonstration_and_refuses_bad_input(tmp_path):
     out = tmp_path / "demos" / "push.npz"
     result = dipper("demo", "--env", "push", "--out", str(out), "--seed", "2")
@@ -163,11 +194,15 @@ def test_dipper_demo_writes_the_demonstration_and_refuses_bad_input(tmp_path):
     assert not (tmp_path / "bad.npz").exists()
 
 
-@pytest.mark.parametrize("env_name, algo", [("push", "dipper-reparam"), ("pick_and_place", "hier"), ("push", "flat")])
+@pytest.mark.parametrize("env_name, algo", [("push", "dipper-reparam"), ("pick_and_place", "hier"), ("push", "flat"),
+                                            ("pick_and_place", "raps"), ("push", "dac"), ("push", "hac")])
 def test_train_and_eval_through_the_cli(env_name, algo, tmp_path):
     run_dir = tmp_path / env_name
     report = train_then_eval(env_name, algo, 98, run_dir, SMALL, episodes=2)
-    assert Demonstration.load(run_dir / "demo.npz").success
+    if algo == "raps":  # hand-written primitives: no SAC primitive to imitate a demonstration
+        assert not (run_dir / "demo.npz").exists()
+    else:
+        assert Demonstration.load(run_dir / "demo.npz").success
     assert report["env"] == env_name and report["episodes"] == 2 and 0.0 <= report["success_rate"] <= 1.0
     assert 0.0 < report["subgoal_distance"] < 1.0
 

@@ -371,3 +371,26 @@ def test_the_maze_controller_follows_the_shortest_path_to_the_goal(env):
         env.reset(seed=seed)
         start_steps = env.goal_steps()[tuple(env.point_cell(demo.achieved[0]))]
         assert demo.success and distance[first] <= 0.05 and 0 < first <= 3 * start_steps + 5
+
+
+def test_the_raps_reach_primitive_goes_straight_to_its_point(env):
+    """``--algo raps``'s *reach* on the maze: in an open maze, k = 15 steps of it from the centre end
+    within 1 cm of the point its arguments name, moving along the straight line to it."""
+    from trainer.raps import Primitives
+
+    env.reset(options={"maze": open_maze(), "start_cell": (4, 4), "goal_cell": (2, 2)})
+    primitives = Primitives("maze", env.subgoal_low, env.subgoal_high)
+    primitives.reset(env)
+    target = at(env, (7, 7))
+    span = env.subgoal_high[:2] - env.subgoal_low[:2]
+    action = np.array([1.0, *((target[:2] - env.subgoal_low[:2]) / span * 2 - 1)], np.float32)
+    np.testing.assert_allclose(primitives.target(action, env._get_obs())[:2], target[:2], atol=1e-6)
+    start, obs = grip(env), env._get_obs()
+    off_line = []
+    for _ in range(15):
+        obs, *_ = env.step(primitives.act(env, obs, action))
+        point = obs["achieved_goal"][:2] - start[:2]
+        line = (target[:2] - start[:2]) / np.linalg.norm(target[:2] - start[:2])
+        off_line.append(abs(point[0] * line[1] - point[1] * line[0]))
+    assert np.linalg.norm(obs["achieved_goal"][:2] - target[:2]) < 0.01
+    assert max(off_line) < 0.01

@@ -10,11 +10,12 @@ from trainer.sac_config import SACConfig
 from trainer.tasks import TASKS
 from trainer.teacher import TeacherConfig
 
-ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "hac", "oracle", "flat",
-         "dpo-flat", "dac")
-SAC_HIGHER = ("hier", "hac")
+ALGOS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "hier", "hac", "raps", "oracle",
+         "flat", "dpo-flat", "dac")
+SAC_HIGHER = ("hier", "hac", "raps")
 """The algos whose higher level is a goal-conditioned SAC on the environment's sparse reward, with its
-own hindsight replay: HIER, and HAC (Levy et al. 2019: + hindsight actions and subgoal testing)."""
+own hindsight replay: HIER, HAC (Levy et al. 2019: + hindsight actions and subgoal testing) and RAPS
+(Dalal et al. 2021: its action a parameterised primitive, run by a hand-written controller)."""
 LABEL_LEARNERS = ("dipper", "dipper-feasible", "dipper-reparam", "dipper-no-v", "dipper-random", "dpo-flat")
 """The algos whose policy learns from labels (DPO, eq. 15): π_U over subgoals, or dpo-flat's π over
 primitive actions; hier, oracle and flat learn nothing from them (held-out accuracy NaN, no DPO
@@ -59,7 +60,10 @@ class TrainConfig:
     reward), hac (Hierarchical Actor-Critic, Levy et al. 2019: hier's two SAC levels with hindsight action
     transitions, the subgoal replaced by the goal the primitive reached, and subgoal testing: with
     probability --hac-test-share a subgoal is chased without exploration noise, and if the primitive
-    misses it the higher level gets a terminal transition with reward −k; no labels), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
+    misses it the higher level gets a terminal transition with reward −k; no labels), raps (RAPS,
+    Dalal et al. 2021: hier's higher SAC choosing a hand-written primitive and its arguments every k
+    steps, trainer.raps: reach on the maze; gripper-reach, open, close on push and pick_and_place; no
+    SAC primitive, no labels), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
     path, to measure the primitive alone), flat (no higher level: single-level goal-conditioned
     SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
     task's demonstration and imitation term where it has one; no pairs, labels or DPO) or dpo-flat
@@ -245,6 +249,9 @@ class TrainConfig:
                      "log_every", "checkpoint_every", "eval_episodes", "higher_hidden", "higher_layers"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
+        if self.algo == "raps" and self.env not in ("maze", "push", "pick_and_place"):
+            raise ConfigError(f"--algo raps has primitives for maze, push and pick_and_place only (the kitchen's RAPS set "
+                              f"is not built yet); got --env {self.env}")
         if self.algo == "oracle" and self.env != "maze":
             raise ConfigError(f"--algo oracle needs the maze's shortest paths; use --env maze (got {self.env!r})")
         task = TASKS[self.env]

@@ -40,6 +40,7 @@ from trainer.dac import Discriminator
 from trainer.demos import DEMO_FILE, record_demo
 from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SharedValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
+from trainer.raps import Primitives
 from trainer.run_lock import hold_run_dir
 from trainer.sac import GoalSAC, HERBuffer, Normalizer, PenaltyBuffer, SACConfig, Transition, mix
 from trainer.tasks import TASKS
@@ -236,6 +237,7 @@ class Trainer:
         self.subgoal_high = np.asarray(unwrapped.subgoal_high, np.float32)
 
         self.acts = config.algo in ACTION_LEARNERS  # dpo-flat: a DPO policy over actions, no SAC primitive
+        self.trains_lower = not self.acts and config.algo != "raps"  # raps' primitives are hand-written
         # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1); dac's on its
         # discriminator's reward, whose range is not the sparse reward's (no target clamp)
         lower_config = dataclasses.replace(config.lower, target_clip=False) if config.algo == "dac" else config.lower
@@ -244,8 +246,8 @@ class Trainer:
         # §5: push, pick and place and kitchen give every algorithm one scripted demonstration,
         # stored in the replay buffer and imitated by the lower level (GoalSAC.update's Q-filtered
         # behaviour cloning, on the demonstration's own hindsight-relabelled transitions)
-        # (dpo-flat learns no SAC to imitate in; dac imitates by its discriminator alone, on every task)
-        wants_demo = (self.task.demo and not self.acts) or config.algo == "dac"
+        # (dpo-flat and raps train no SAC primitive to imitate in; dac imitates by its discriminator alone, on every task)
+        wants_demo = (self.task.demo and self.trains_lower) or config.algo == "dac"
         self.demo = record_demo(config.env) if wants_demo else None
         self.demo_buffer: HERBuffer | None = None
         if self.demo is not None:
@@ -262,10 +264,13 @@ class Trainer:
             self.discriminator_optimizer = torch.optim.Adam(self.discriminator.parameters(), lr=config.lower.lr_critic)
         # higher level: π_U trained by DIPPER (eq. 15), or by SAC for the HIER baseline
         self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
+        # raps: the higher level's action is a primitive and its arguments (trainer.raps), run for k steps
+        self.primitives = Primitives(config.env, self.subgoal_low, self.subgoal_high) if config.algo == "raps" else None
         if config.algo in SAC_HIGHER:
-            self.higher_sac = GoalSAC(obs_dim, goal_dim, goal_dim, config.lower, seed=config.seed + 1)
+            higher_dim = goal_dim if self.primitives is None else self.primitives.action_dim
+            self.higher_sac = GoalSAC(obs_dim, goal_dim, higher_dim, config.lower, seed=config.seed + 1)
             # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
-            self.higher_buffer = self._buffer(self.higher_steps, goal_dim, dataclasses.replace(config.lower, her_window=0))
+            self.higher_buffer = self._buffer(self.higher_steps, higher_dim, dataclasses.replace(config.lower, her_window=0))
             # hac: the subgoal-testing penalties, −k (the primitive's k steps, HAC's −H) and no bootstrap
             self.penalties = PenaltyBuffer(max(1, config.lower.buffer_episodes) * self.higher_steps, obs_dim, goal_dim,
                                            goal_dim, penalty=-float(self.k)) if config.algo == "hac" else None
@@ -403,6 +408,8 @@ class Trainer:
             return waypoint, np.zeros_like(waypoint), 0.0
         if self.config.algo in SAC_HIGHER:
             action = self.higher_sac.act(obs["observation"], goal, explore=explore).astype(np.float32)
+            if self.primitives is not None:  # raps: where the primitive aims stands for its subgoal
+                return self.primitives.target(action, obs), action, 0.0
             return self.hier_subgoal(action, obs["achieved_goal"]), action, 0.0
         anchor = self.anchor(goal, obs["achieved_goal"])
         anchor_t = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
@@ -419,15 +426,22 @@ class Trainer:
         waypoint = env.unwrapped.waypoint(obs["achieved_goal"], ORACLE_CELLS).astype(np.float32)
         return np.clip(waypoint, self.subgoal_low, self.subgoal_high)
 
-    def chase(self, env, obs: dict, subgoal: np.ndarray, explore: bool, raw: bool = False) -> tuple[dict, dict, list]:
+    def chase(self, env, obs: dict, subgoal: np.ndarray, explore: bool, raw: bool = False,
+              primitive: np.ndarray | None = None) -> tuple[dict, dict, list]:
         """k primitive actions toward ``subgoal``: the last observation and info, and per action
         (state, achieved goal, action, physics state) after it. ``raw`` steps the unwrapped env, so
-        the time limit does not count the steps (a branch)."""
+        the time limit does not count the steps (a branch). With ``primitive`` (raps) the actions
+        are that primitive's controller's."""
         step = env.unwrapped.step if raw else env.step
         info: dict = {"is_success": False}
         trace = []
         for _ in range(self.k):
-            action = self.flat_action(obs, explore) if self.acts else self.lower.act(obs["observation"], subgoal, explore=explore)
+            if primitive is not None:
+                action = self.primitives.act(env, obs, primitive)
+            elif self.acts:
+                action = self.flat_action(obs, explore)
+            else:
+                action = self.lower.act(obs["observation"], subgoal, explore=explore)
             obs, _, _, _, info = step(action)
             trace.append((obs["observation"][: self.state_dim], obs["achieved_goal"], action,
                           env.unwrapped.get_replay_state()))
@@ -488,6 +502,8 @@ class Trainer:
         replay.append(unwrapped.get_replay_state())
         subgoals, higher_actions, logps, branches, missed = [], [], [], [], []
         info = {"is_success": False}
+        if self.primitives is not None:
+            self.primitives.reset(env)
         for step in range(self.higher_steps):
             # hac's subgoal testing: this subgoal is chased without the primitive's exploration noise
             tested = explore and self.config.algo == "hac" and self.rng.random() < self.config.hac_test_share
@@ -506,7 +522,8 @@ class Trainer:
             logps.append(logp)
             self.poll_labels()
             with self.noise(noise_seed):
-                obs, info, trace = self.chase(env, obs, subgoal, explore and not tested)
+                obs, info, trace = self.chase(env, obs, subgoal, explore and not tested,
+                                              primitive=higher_action if self.primitives is not None else None)
             if tested and np.linalg.norm(obs["achieved_goal"] - subgoal) > self.config.lower.distance_threshold:
                 missed.append(step)
             for state, reached, action, physics in trace:
@@ -703,7 +720,7 @@ class Trainer:
     def lower_update(self) -> dict[str, float]:
         """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18)."""
         losses: dict[str, float] = {}
-        if self.acts:  # dpo-flat has no SAC primitive: its π learns from labels alone
+        if not self.trains_lower:  # dpo-flat's π learns from labels alone; raps runs hand-written primitives
             return losses
         for _ in range(self.config.n_batches):
             self.poll_labels()
@@ -939,7 +956,7 @@ class Trainer:
         episode = self.twin_rollout(obs)
         self.env_steps += len(episode.action) + self.k * len(episode.branches)
 
-        if not self.acts:  # dpo-flat has no primitive to replay for
+        if self.trains_lower:  # dpo-flat and raps have no SAC primitive to replay for
             self.lower_buffer.store_episode(episode.context, episode.state, episode.achieved,
                                             np.repeat(episode.subgoals, self.k, axis=0), episode.action)
             sample = self.lower_buffer.sample(len(episode.action), self.rng)
