@@ -972,9 +972,9 @@ class Trainer:
                 steps = self.higher_steps
                 reached, before = episode.achieved[self.k :: self.k][:steps], episode.achieved[:: self.k][:steps]
                 higher_actions = self.hier_action(reached, before)
-                tested = episode.missed_tests
-                obs = np.concatenate([episode.state[:: self.k][tested], context[tested]], 1)
-                self.penalties.add(obs, goals[tested], episode.higher_actions[tested])
+                missed = episode.missed_tests
+                obs = np.concatenate([episode.state[:: self.k][missed], context[missed]], 1)
+                self.penalties.add(obs, goals[missed], episode.higher_actions[missed])
             self.higher_buffer.store_episode(episode.context, episode.state[:: self.k], episode.achieved[:: self.k],
                                              goals, higher_actions)
             sample = self.higher_buffer.sample(self.higher_steps, self.rng)
