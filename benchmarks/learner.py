@@ -51,6 +51,8 @@ VARIANTS: dict[str, list[str]] = {
     "dpo-flat": ["--algo", "dpo-flat"],
     "dipper-random": ["--algo", "dipper-random"],
     "hac": ["--algo", "hac"],
+    "raps": ["--algo", "raps"],
+    "dac": ["--algo", "dac"],
     "dipper-one": ["--twin-explore", "one"],
     "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
                "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
@@ -238,7 +240,7 @@ def plot(results: list[dict], path: Path, env: str) -> None:
         success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
         line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
         success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
-        no_labels = variant.startswith(("hier", "hac", "flat", "oracle"))  # learners without a π_U trained on labels
+        no_labels = variant.startswith(("hier", "hac", "raps", "dac", "flat", "oracle"))  # learners without a π_U trained on labels
         for r in ([] if no_labels else (r for r in results if r["variant"] == variant)):  # label efficiency
             rows = [row for row in r["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
             labels_ax.plot([row["labels"] for row in rows], [row["eval_success_rate"] for row in rows],
