@@ -882,7 +882,7 @@ class Trainer:
         subgoal-testing penalties in proportion to their share of all higher-level transitions (one
         replay, as HAC keeps them)."""
         penalties = len(self.penalties) if self.config.algo == "hac" else 0
-        share = penalties / (penalties + len(self.higher_buffer) * self.higher_steps)
+        share = penalties / (penalties + len(self.higher_buffer) * self.higher_steps) if penalties else 0.0
         tested = int(self.rng.binomial(size, share)) if penalties else 0
         batch = self.higher_buffer.sample(size - tested, self.rng)
         return mix(batch, self.penalties.sample(tested, self.rng)) if tested else batch
