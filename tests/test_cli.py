@@ -93,7 +93,6 @@ def test_rerun_resumes_from_the_checkpoint(trained_run):
         (["--pairing", "pairs"], "unknown pairing 'pairs'; use --pairing with one of: same-start, random"),
         (["--holdout-share", "1"], "--holdout-share must be in [0, 1)"),
         (["--algo", "dpo-flat", "--pairing", "branch", "--segment-length", "1"], "--algo dpo-flat has no subgoals to branch on"),
-        (["--algo", "raps", "--env", "kitchen"], "--algo raps has primitives for maze, push and pick_and_place only"),
         (["--hac-test-share", "1.5"], "--hac-test-share must be in [0, 1]"),
         (["--steps", "-5"], "--steps must be >= 0"),
         (["--seed", "3", "--alpha", "0.7"], "made by another config"),

@@ -118,8 +118,71 @@ def test_a_clip_renders_and_decodes(tmp_path):
     assert frames.std() > 20  # a picture, not a blank frame
 
 
-def test_train_and_eval_through_the_cli(tmp_path):
+def test_the_raps_primitives_move_the_arm_as_specified_and_open_the_door():
+    """``--algo raps``'s kitchen set, each call k = 15 steps: *reach* ends within 1.5 cm of its point,
+    *grasp* closes the fingers on the handle, reaches along the handle's arc then open the door (the
+    environment's own test), *lift* and *pull* / *push* move the hand by their amounts along z and y,
+    *rotate* turns the gripper's yaw by its angle, and *open* opens the fingers again."""
+    from trainer.raps import KITCHEN_MOVE, KITCHEN_TURN, Primitives
+
+    env = TASK.make()
+    obs, _ = env.reset(seed=4)
+    unwrapped = env.unwrapped
+    primitives = Primitives("kitchen", unwrapped.subgoal_low, unwrapped.subgoal_high)
+    primitives.reset(env)
+    low, high = unwrapped.subgoal_low[:3].astype(float), unwrapped.subgoal_high[:3].astype(float)
+    assert primitives.names == ("reach", "grasp", "lift", "push", "pull", "rotate", "open", "close")
+
+    def call(name, args=()):
+        nonlocal obs
+        action = np.full(primitives.action_dim, -1.0, np.float32)
+        index = primitives.names.index(name)
+        action[index] = 1.0
+        start = len(primitives.names) + sum(primitives.arg_dims[:index])
+        action[start : start + len(args)] = args
+        primitives.begin(env, obs, action)
+        for _ in range(TASK.subgoal_period):
+            obs, _, _, _, info = env.step(primitives.act(env, obs))
+        return info
+
+    def at(point):  # the arguments of a point of the hand's part of the subgoal box
+        return (np.asarray(point) - low) / (high - low) * 2 - 1
+
+    handle = unwrapped.handle_position(0.0)
+    in_front = handle + np.array([0.0, -0.1, 0.0])  # 10 cm in front of the closed door
+    call("reach", at(in_front))
+    call("reach", at(in_front))
+    assert np.linalg.norm(unwrapped.end_effector() - in_front) < 0.015
+    opening = unwrapped.finger_opening()
+    call("grasp", at(handle))
+    assert np.linalg.norm(unwrapped.end_effector() - handle) < 0.02 and unwrapped.finger_opening() < opening - 0.03
+    infos = [call("reach", at(unwrapped.handle_position(arc))) for arc in (0.1, 0.2, 0.3)]
+    assert not infos[0]["is_success"] and infos[-1]["is_success"]  # the door opened, by the env's own test
+
+    start = unwrapped.end_effector()
+    call("lift", [0.4])
+    np.testing.assert_allclose(unwrapped.end_effector() - start, [0, 0, 0.4 * KITCHEN_MOVE], atol=0.01)
+    start = unwrapped.end_effector()
+    call("pull", [0.0])
+    np.testing.assert_allclose(unwrapped.end_effector() - start, [0, -0.5 * KITCHEN_MOVE, 0], atol=0.01)
+    start = unwrapped.end_effector()
+    call("push", [-0.2])
+    np.testing.assert_allclose(unwrapped.end_effector() - start, [0, 0.4 * KITCHEN_MOVE, 0], atol=0.01)
+    call("rotate", [0.5])
+    turned = unwrapped.data.site_xmat[unwrapped.model.site("end_effector").id].reshape(3, 3) @ unwrapped.home_rotation.T
+    assert np.arctan2(turned[1, 0], turned[0, 0]) == pytest.approx(0.5 * KITCHEN_TURN, abs=0.03)
+    closed = unwrapped.finger_opening()
+    call("open")
+    assert unwrapped.finger_opening() > closed + 0.03
+    env.close()
+
+
+@pytest.mark.parametrize("algo", ["dipper-reparam", "raps"])
+def test_train_and_eval_through_the_cli(algo, tmp_path):
     run_dir = tmp_path / "kitchen"
-    report = train_then_eval("kitchen", "dipper-reparam", 450, run_dir, SMALL, episodes=1)
-    assert Demonstration.load(run_dir / "demo.npz").success
+    report = train_then_eval("kitchen", algo, 450, run_dir, SMALL, episodes=1)
+    if algo == "raps":  # hand-written primitives: no SAC primitive to imitate a demonstration
+        assert not (run_dir / "demo.npz").exists()
+    else:
+        assert Demonstration.load(run_dir / "demo.npz").success
     assert report["env"] == "kitchen" and report["episodes"] == 1 and 0.0 <= report["success_rate"] <= 1.0

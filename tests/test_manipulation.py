@@ -163,8 +163,9 @@ def test_the_raps_primitives_reach_and_open_and_close_the_fingers():
     def run(scores, args=(0.0, 0.0, 0.0)):
         nonlocal obs
         action = np.array([*scores, *args], np.float32)
+        primitives.begin(env, obs, action)
         for _ in range(7):
-            obs, *_ = env.step(primitives.act(env, obs, action))
+            obs, *_ = env.step(primitives.act(env, obs))
         return action
 
     reach = run((1, 0, 0), (0.3, -0.4, 0.5))

@@ -387,8 +387,9 @@ def test_the_raps_reach_primitive_goes_straight_to_its_point(env):
     np.testing.assert_allclose(primitives.target(action, env._get_obs())[:2], target[:2], atol=1e-6)
     start, obs = grip(env), env._get_obs()
     off_line = []
+    primitives.begin(env, obs, action)
     for _ in range(15):
-        obs, *_ = env.step(primitives.act(env, obs, action))
+        obs, *_ = env.step(primitives.act(env, obs))
         point = obs["achieved_goal"][:2] - start[:2]
         line = (target[:2] - start[:2]) / np.linalg.norm(target[:2] - start[:2])
         off_line.append(abs(point[0] * line[1] - point[1] * line[0]))

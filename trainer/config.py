@@ -62,8 +62,8 @@ class TrainConfig:
     probability --hac-test-share a subgoal is chased without exploration noise, and if the primitive
     misses it the higher level gets a terminal transition with reward −k; no labels), raps (RAPS,
     Dalal et al. 2021: hier's higher SAC choosing a hand-written primitive and its arguments every k
-    steps, trainer.raps: reach on the maze; gripper-reach, open, close on push and pick_and_place; no
-    SAC primitive, no labels), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
+    steps, trainer.raps: reach on the maze; gripper-reach, open, close on push and pick_and_place; reach,
+    grasp, lift, push, pull, rotate, open, close in the kitchen; no SAC primitive, no labels), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
     path, to measure the primitive alone), flat (no higher level: single-level goal-conditioned
     SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
     task's demonstration and imitation term where it has one; no pairs, labels or DPO) or dpo-flat
@@ -249,9 +249,6 @@ class TrainConfig:
                      "log_every", "checkpoint_every", "eval_episodes", "higher_hidden", "higher_layers"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be > 0; got {getattr(self, name)}")
-        if self.algo == "raps" and self.env not in ("maze", "push", "pick_and_place"):
-            raise ConfigError(f"--algo raps has primitives for maze, push and pick_and_place only (the kitchen's RAPS set "
-                              f"is not built yet); got --env {self.env}")
         if self.algo == "oracle" and self.env != "maze":
             raise ConfigError(f"--algo oracle needs the maze's shortest paths; use --env maze (got {self.env!r})")
         task = TASKS[self.env]

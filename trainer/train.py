@@ -435,9 +435,11 @@ class Trainer:
         step = env.unwrapped.step if raw else env.step
         info: dict = {"is_success": False}
         trace = []
+        if primitive is not None:
+            self.primitives.begin(env, obs, primitive)
         for _ in range(self.k):
             if primitive is not None:
-                action = self.primitives.act(env, obs, primitive)
+                action = self.primitives.act(env, obs)
             elif self.acts:
                 action = self.flat_action(obs, explore)
             else:

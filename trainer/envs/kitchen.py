@@ -143,7 +143,8 @@ class KitchenMicrowaveEnv(gymnasium.Env):
         self.kitchen.reset(seed=0)
         self.handle_radius = float(np.linalg.norm(self._handle_offset[:2]))
         """Horizontal distance of the handle from the hinge (0.487 m): metres of arc per radian."""
-        self._home_rotation = self.data.site_xmat[self._ee_site].reshape(3, 3).copy()
+        self.home_rotation = self.data.site_xmat[self._ee_site].reshape(3, 3).copy()
+        """The end effector's start orientation (world 3×3): pointing at the door, fingers horizontal."""
         self._servo_gain = m.actuator_gainprm[:ARM_JOINTS, 0].copy()  # N m per rad of servo error
         bounds = self.kitchen.robot_env.robot_pos_bound[:ARM_JOINTS]  # where the env clips its aim
         self._arm_low, self._arm_high = bounds[:, 0] + _LIMIT_MARGIN, bounds[:, 1] - _LIMIT_MARGIN
@@ -292,17 +293,15 @@ class KitchenMicrowaveEnv(gymnasium.Env):
         handle's arc toward ``GOAL_ANGLE`` and holds there. The gripper keeps its start
         orientation throughout (pointing at the door, fingers either side of the vertical handle
         bar: the round bar turns in the grasp as the door swings). Each desired end-effector
-        motion and orientation correction becomes joint velocities through the site Jacobian
-        (``mj_jacSite``) and a damped pseudo-inverse, with each joint that would pass its limit
-        locked and the rest solved again.
+        motion and orientation correction becomes joint velocities by ``arm_action``.
         """
-        m, d = self.model, self.data
+        d = self.data
         ee = d.site_xpos[self._ee_site]
         angle = self.door_angle()
         arc = -angle * self.handle_radius
         handle = self.handle_position(arc)
         outward = np.array([np.sin(angle), -np.cos(angle), 0.0])  # the door's normal, toward the robot
-        fingers = d.qpos[ARM_JOINTS:9].sum()
+        fingers = self.finger_opening()
 
         offset = ee - handle
         along = float(offset @ outward)
@@ -311,18 +310,38 @@ class KitchenMicrowaveEnv(gymnasium.Env):
             # reach: line up in front of the handle, then move in along the door's normal
             # (a funnel: the farther off the normal, the farther out)
             standoff = _STANDOFF * min(1.0, np.linalg.norm(lateral) / _FUNNEL) if along > 0 else _STANDOFF
-            motion = _limit(_POSITION_GAIN * (handle + outward * standoff - ee), _REACH_SPEED)
-            finger_action = 1.0
-        elif fingers > 0.045:
-            motion = _limit(_POSITION_GAIN * (handle - ee), _REACH_SPEED)  # grasp: hold on the handle
-            finger_action = -1.0
-        else:
-            lead = min(arc + _PULL_STEP * self.handle_radius, self.goal[3])
-            motion = _limit(_POSITION_GAIN * (self.handle_position(lead) - ee), _REACH_SPEED)
-            finger_action = -1.0
+            return self.move_toward(handle + outward * standoff, 1.0)
+        if fingers > 0.045:
+            return self.move_toward(handle, -1.0)  # grasp: hold on the handle
+        lead = min(arc + _PULL_STEP * self.handle_radius, self.goal[3])
+        return self.move_toward(self.handle_position(lead), -1.0)
 
-        rotation = d.site_xmat[self._ee_site].reshape(3, 3)
-        turn = 0.5 * sum(np.cross(rotation[:, i], self._home_rotation[:, i]) for i in range(3))
+    def move_toward(self, point: np.ndarray, finger_action: float, rotation: np.ndarray | None = None) -> np.ndarray:
+        """The action of one step of the hand toward ``point`` (world, metres): ``_POSITION_GAIN`` of the
+        way, at most ``_REACH_SPEED``, turning toward ``rotation`` (default: the start orientation)."""
+        motion = _limit(_POSITION_GAIN * (np.asarray(point, np.float64) - self.end_effector()), _REACH_SPEED)
+        return self.arm_action(motion, finger_action, self.home_rotation if rotation is None else rotation)
+
+    def end_effector(self) -> np.ndarray:
+        """World position of the end-effector site (metres)."""
+        return self.data.site_xpos[self._ee_site].copy()
+
+    def finger_opening(self) -> float:
+        """The two finger joints' positions summed (metres; about 0.08 open, 0 closed)."""
+        return float(self.data.qpos[ARM_JOINTS:9].sum())
+
+    def arm_action(self, motion: np.ndarray, finger_action: float, rotation: np.ndarray) -> np.ndarray:
+        """The joint-velocity action that moves the end effector by ``motion`` (metres, this step),
+        turns it toward the world ``rotation`` (3×3) and drives the fingers by ``finger_action``
+        (+1 opens, -1 closes): the scripted controller's and the RAPS primitives' (``trainer.raps``)
+        Cartesian control.
+
+        The twist becomes joint velocities through the site Jacobian (``mj_jacSite``) and a damped
+        pseudo-inverse, with each joint that would pass its limit locked and the rest solved again.
+        """
+        m, d = self.model, self.data
+        current = d.site_xmat[self._ee_site].reshape(3, 3)
+        turn = 0.5 * sum(np.cross(current[:, i], rotation[:, i]) for i in range(3))
         jacp = np.zeros((3, m.nv))
         jacr = np.zeros((3, m.nv))
         mujoco.mj_jacSite(m, d, jacp, jacr, self._ee_site)
