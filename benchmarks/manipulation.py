@@ -27,7 +27,7 @@ from maze import score_run, watch
 
 ROOT = Path(__file__).resolve().parent.parent
 ENVS = ("push", "pick_and_place")
-ALGOS = ("dipper-feasible", "dipper-reparam", "dipper", "dipper-no-v", "hier", "hac", "dipper-random", "flat", "dpo-flat")
+ALGOS = ("dipper-feasible", "dipper-reparam", "dipper", "dipper-no-v", "hier", "hac", "dipper-random", "flat", "dpo-flat", "raps", "dac")
 
 
 def train_command(args: argparse.Namespace, env: str, algo: str, run_dir: Path) -> list[str]:
