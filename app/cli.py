@@ -35,17 +35,19 @@ def train(config: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()
                       "labels": trainer.labels_seen, "episodes": trainer.episodes}))
 
 
-def eval(run_dir: str, episodes: int = 20, seed: int = 0) -> None:  # noqa: A001 (the subcommand's name)
-    """Evaluate a run's checkpoint on held-out maze seeds; prints one JSON line.
+def eval(run_dir: str, episodes: int = 20, seed: int = 0, subgoals: str = "policy") -> None:  # noqa: A001 (the subcommand's name)
+    """Evaluate a run's checkpoint on held-out seeds (never used in training); prints one JSON line.
 
     Args:
         run_dir: run folder written by `dipper train`.
         episodes: evaluation episodes.
-        seed: seed of the held-out evaluation mazes.
+        seed: picks the held-out evaluation seeds.
+        subgoals: "policy" (the higher level's) or "goal" (the task's goal as every subgoal: the trained
+            primitive alone, to see what the higher level adds).
     """
     from trainer.train import evaluate_run
 
-    print(json.dumps(evaluate_run(Path(run_dir), episodes, seed)))
+    print(json.dumps(evaluate_run(Path(run_dir), episodes, seed, subgoals)))
 
 
 SERVE_DEFAULTS = TrainConfig(teacher="none", steps=10_000_000)

@@ -73,6 +73,36 @@ def test_eval_prints_one_json_line(trained_run):
     assert report["env_steps"] == 450 and report["episodes"] == 2
 
 
+def test_eval_with_the_goal_as_every_subgoal_runs_the_primitive_alone(tmp_path):
+    """`dipper eval --subgoals goal`: every subgoal is the task's goal (clipped to the box), so the report
+    is the trained primitive's alone; a wrong value is refused in one line and the run is untouched.
+    (On a HIER run: its SAC higher level's subgoals are not the goal, as a goal-anchored π_U's can be.)"""
+    from trainer.train import EVAL_SEED_BASE, load_run
+
+    run_dir = tmp_path / "hier"
+    assert dipper("train", "--env", "maze", "--algo", "hier", "--steps", "225", "--run-dir", str(run_dir),
+                  *SMALL).returncode == 0
+    result = dipper("eval", "--run-dir", str(run_dir), "--episodes", "2", "--seed", "1", "--subgoals", "goal")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["subgoals"] == "goal" and report["episodes"] == 2 and 0.0 <= report["success_rate"] <= 1.0
+    trainer = load_run(run_dir)
+    env = trainer.task.make()
+    obs, _ = env.reset(seed=EVAL_SEED_BASE + 10_000)
+    goal = np.clip(obs["desired_goal"], trainer.subgoal_low, trainer.subgoal_high)
+    policy = trainer.run_episode(env, obs, explore=False).subgoals
+    trainer.subgoals_are_goal = True
+    obs, _ = env.reset(seed=EVAL_SEED_BASE + 10_000)
+    chased = trainer.run_episode(env, obs, explore=False).subgoals
+    trainer.store.close()
+    np.testing.assert_allclose(chased, np.broadcast_to(goal, chased.shape))
+    assert not np.allclose(policy, chased)  # the higher level's own subgoals are not the goal
+    before = (run_dir / "checkpoint.pt").read_bytes()
+    bad = dipper("eval", "--run-dir", str(run_dir), "--subgoals", "oracle")
+    assert bad.returncode == 2 and "unknown --subgoals 'oracle'; use one of: policy, goal" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and (run_dir / "checkpoint.pt").read_bytes() == before
+
+
 def test_rerun_resumes_from_the_checkpoint(trained_run):
     result = dipper("train", "--env", "maze", "--algo", "dipper", "--teacher", "scripted", "--steps", "675",
                     "--seed", "3", "--run-dir", str(trained_run), *SMALL)

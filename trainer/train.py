@@ -50,6 +50,8 @@ from trainer.teacher import ScriptedTeacher
 REPLAY = "replay.npz"  # the hindsight buffers, beside the checkpoint (streamed, never pickled)
 METRICS = "metrics.csv"
 EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
+EVAL_SUBGOALS = ("policy", "goal")
+"""`dipper eval --subgoals`: the higher level's subgoals, or the task's goal g* as every subgoal."""
 TEACHER_NAME = "scripted-teacher"
 DPO_COLUMNS = ("dpo_loss", "feasibility_loss", "kl_loss", "dpo_grad_norm", "feasibility_grad_norm", "kl_grad_norm",
                "log_std", "policy_value", "strict_share")
@@ -238,6 +240,7 @@ class Trainer:
 
         self.acts = config.algo in ACTION_LEARNERS  # dpo-flat: a DPO policy over actions, no SAC primitive
         self.trains_lower = not self.acts and config.algo != "raps"  # raps' primitives are hand-written
+        self.subgoals_are_goal = False  # `dipper eval --subgoals goal`: g* in place of the higher level
         # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1); dac's on its
         # discriminator's reward, whose range is not the sparse reward's (no target clamp)
         lower_config = dataclasses.replace(config.lower, target_clip=False) if config.algo == "dac" else config.lower
@@ -398,9 +401,10 @@ class Trainer:
 
         ``--algo oracle`` (maze) proposes ``env``'s waypoint ORACLE_CELLS cells ahead on a shortest path;
         ``--algo flat``, ``dac`` and ``dpo-flat`` have no higher level: the primitive (dpo-flat: its π)
-        always chases g* (clipped to the box)."""
+        always chases g* (clipped to the box); so does every algo's while ``subgoals_are_goal`` (`dipper
+        eval --subgoals goal`)."""
         goal = obs["desired_goal"]
-        if self.config.algo in ("flat", "dac", *ACTION_LEARNERS):
+        if self.config.algo in ("flat", "dac", *ACTION_LEARNERS) or self.subgoals_are_goal:
             subgoal = np.clip(goal, self.subgoal_low, self.subgoal_high).astype(np.float32)
             return subgoal, np.zeros_like(subgoal), 0.0
         if self.config.algo == "oracle":
@@ -992,14 +996,26 @@ class Trainer:
         return episode
 
     # -- evaluation -------------------------------------------------------------------------------
-    def evaluate(self, episodes: int, seed: int) -> dict[str, float]:
-        """Deterministic policies on held-out maze seeds: success rate and subgoal distance."""
+    def evaluate(self, episodes: int, seed: int, subgoals: str = "policy") -> dict[str, float]:
+        """Deterministic policies on held-out seeds: success rate and subgoal distance.
+
+        ``subgoals="goal"`` replaces the higher level by the task's goal g* (clipped to the subgoal
+        box) as every subgoal: the trained primitive alone, to tell what the higher level adds."""
+        if subgoals not in EVAL_SUBGOALS:
+            raise ConfigError(f"unknown --subgoals {subgoals!r}; use one of: {', '.join(EVAL_SUBGOALS)}")
+        if subgoals == "goal" and not self.trains_lower:
+            raise ConfigError(f"--subgoals goal runs the SAC primitive alone; --algo {self.config.algo} has none "
+                              "(use --subgoals policy)")
         env = self.task.make()
         results = []
-        for i in range(episodes):
-            obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
-            results.append(self.run_episode(env, obs, explore=False))
-        env.close()
+        self.subgoals_are_goal = subgoals == "goal"
+        try:
+            for i in range(episodes):
+                obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+                results.append(self.run_episode(env, obs, explore=False))
+        finally:
+            self.subgoals_are_goal = False
+            env.close()
         return {
             "success_rate": float(np.mean([e.success for e in results])),
             "subgoal_distance": float(np.mean([e.subgoal_distance(self.k) for e in results])),
@@ -1216,14 +1232,21 @@ def load_run(run_dir: str | os.PathLike) -> Trainer:
     return trainer
 
 
-def evaluate_run(run_dir: Path, episodes: int, seed: int) -> dict:
-    """`dipper eval`: a run folder's checkpoint on ``episodes`` held-out seeds (``seed`` picks them)."""
+def evaluate_run(run_dir: Path, episodes: int, seed: int, subgoals: str = "policy") -> dict:
+    """`dipper eval`: a run folder's checkpoint on ``episodes`` held-out seeds (``seed`` picks them);
+    ``subgoals`` as ``Trainer.evaluate``'s."""
     if episodes <= 0:
         raise ConfigError(f"--episodes must be > 0; got {episodes}")
+    if subgoals not in EVAL_SUBGOALS:
+        raise ConfigError(f"unknown --subgoals {subgoals!r}; use one of: {', '.join(EVAL_SUBGOALS)}")
     trainer = load_run(run_dir)
     config = trainer.config
-    result = trainer.evaluate(episodes, seed)
-    labels = trainer.store.counts()["labels"]
-    trainer.store.close()
-    return {"env": config.env, "algo": config.algo, "env_steps": trainer.env_steps, "labels": labels, "seed": seed,
-            **result}
+    try:
+        result = trainer.evaluate(episodes, seed, subgoals)
+        labels = trainer.store.counts()["labels"]
+    finally:
+        trainer.store.close()
+    report = {"env": config.env, "algo": config.algo, "env_steps": trainer.env_steps, "labels": labels, "seed": seed}
+    if subgoals != "policy":
+        report["subgoals"] = subgoals
+    return {**report, **result}
