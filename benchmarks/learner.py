@@ -4,7 +4,9 @@ Every cell (a variant × a seed) trains through the real CLI (`dipper train --mi
 teacher, the same label budget and extra flags for all) with one torch thread; ``--jobs`` cells
 run at once (2 on this 2-core machine: one core each). The last checkpoint of each is scored by
 `dipper eval` on ``--final-eval-episodes`` held-out seeds (evaluation seeds start at 1,000,000;
-training resets never use them). Per variant: mean success over seeds with a 95 % bootstrap
+training resets never use them), and again with the task's goal as every subgoal (``--goal-eval``,
+on by default: `dipper eval --subgoals goal`, the same primitive without its higher level, on the
+same seeds; what the higher level adds). Per variant: mean success over seeds with a 95 % bootstrap
 interval (10,000 resamples of the seeds), success curves with a band (min–max over seeds) in a PNG,
 and a Markdown table to paste into the README.
 
@@ -59,6 +61,10 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
+NO_PRIMITIVE = ("raps", "dpo-flat")
+"""Algos without a SAC primitive to score alone (``--goal-eval``)."""
+
+
 def variant_flags(variant: str) -> list[str]:
     """The `dipper train` flags of ``variant``: a name of ``VARIANTS``, optionally followed by
     ``@`` and more flags joined by commas (``goal-only@--n-batches=60,--lower.her-window=45``)."""
@@ -111,6 +117,9 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--final-eval-episodes", type=int, default=100, help="held-out seeds for the final score")
     parser.add_argument("--eval-seed", type=int, default=77, help="`dipper eval --seed` of the final score")
+    parser.add_argument("--goal-eval", action=argparse.BooleanOptionalAction, default=True,
+                        help="also score each checkpoint with the task's goal as every subgoal (`dipper eval "
+                             "--subgoals goal`): what the higher level adds over its primitive alone")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "learner")
     parser.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
                         help="train nothing: summarise and plot into --out the cells already scored in these "
@@ -167,10 +176,21 @@ def main() -> None:
                 print(f"{name}: training failed (exit {process.returncode}), see {args.out / (name + '.log')}",
                       file=sys.stderr)
                 continue
-            cell["score"] = scoring.submit(score_run, cell["run_dir"], args.final_eval_episodes, args.eval_seed,
-                                           wall, cell["peak"])
+            cell["score"] = scoring.submit(score_cell, cell["run_dir"], args, wall, cell["peak"])
 
     report(results, args)
+
+
+def score_cell(run_dir: Path, args: argparse.Namespace, wall: float, peak: float) -> dict | None:
+    """A trained cell's final score on the held-out seeds and, with ``--goal-eval``, the same
+    checkpoint's with the task's goal as every subgoal (`dipper eval --subgoals goal`: its primitive
+    alone; nan for an algo without a SAC primitive), on the same seeds."""
+    score = score_run(run_dir, args.final_eval_episodes, args.eval_seed, wall, peak)
+    algo = json.loads((run_dir / "config.json").read_text()).get("algo")
+    if score is not None and args.goal_eval and algo not in NO_PRIMITIVE:
+        alone = score_run(run_dir, args.final_eval_episodes, args.eval_seed, wall, peak, subgoals="goal")
+        score["goal_success_rate"] = float("nan") if alone is None else alone["eval_success_rate"]
+    return score
 
 
 def collect(folders: list[Path], env: str) -> list[dict]:
@@ -205,8 +225,8 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
              f"last checkpoint on {args.final_eval_episodes} held-out seeds; flags for all: "
              f"`{' '.join(args.extra) or '(defaults)'}`", "",
              "| variant | seeds | success mean | 95 % bootstrap CI | per seed | env steps (mean) | labels (mean) | "
-             f"labels to {LABEL_TARGET:g} (per seed) | subgoal distance (m) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"labels to {LABEL_TARGET:g} (per seed) | subgoal distance (m) | g* as every subgoal (mean; per seed) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for variant in args.variants:
         rows = [r for r in results if r["variant"] == variant]
         if not rows:
@@ -217,8 +237,16 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
                      f"{', '.join(f'{s:.2f}' for s in success)} | {np.mean([r['env_steps'] for r in rows]):,.0f} | "
                      f"{np.mean([r['labels'] for r in rows]):,.0f} | "
                      f"{', '.join(format(labels_to_reach(r['curve']), '.0f') for r in rows)} | "
-                     f"{np.mean([r['subgoal_distance'] for r in rows]):.3f} |")
+                     f"{np.mean([r['subgoal_distance'] for r in rows]):.3f} | {goal_column(rows)} |")
     return "\n".join(lines) + "\n"
+
+
+def goal_column(rows: list[dict]) -> str:
+    """The ``--goal-eval`` scores of a variant's cells: mean and per seed (– where not measured)."""
+    alone = [r.get("goal_success_rate", float("nan")) for r in rows]
+    if all(np.isnan(alone)):
+        return "–"
+    return f"{np.nanmean(alone):.3f}; {', '.join(f'{a:.2f}' for a in alone)}"
 
 
 def plot(results: list[dict], path: Path, env: str) -> None:

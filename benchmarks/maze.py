@@ -63,12 +63,13 @@ def read_curve(run_dir: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
 
 
-def score_run(run_dir: Path, episodes: int, seed: int, wall_s: float, peak_gb: float | None) -> dict | None:
+def score_run(run_dir: Path, episodes: int, seed: int, wall_s: float, peak_gb: float | None,
+              subgoals: str = "policy") -> dict | None:
     """`dipper eval` of a run's checkpoint on held-out seeds, with its curve, wall time and peak memory
-    (None, said on stderr, when the evaluation fails)."""
+    (None, said on stderr, when the evaluation fails); ``subgoals`` is `dipper eval --subgoals`."""
     evaluation = subprocess.run(
         [sys.executable, "-m", "app.cli", "eval", "--run-dir", str(run_dir), "--episodes", str(episodes),
-         "--seed", str(seed)],
+         "--seed", str(seed), "--subgoals", subgoals],
         cwd=ROOT, capture_output=True, text=True,
     )
     if evaluation.returncode != 0:  # e.g. stopped at a deadline before its first checkpoint
