@@ -238,6 +238,15 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
                      f"{np.mean([r['labels'] for r in rows]):,.0f} | "
                      f"{', '.join(format(labels_to_reach(r['curve']), '.0f') for r in rows)} | "
                      f"{np.mean([r['subgoal_distance'] for r in rows]):.3f} | {goal_column(rows)} |")
+    kinds = sorted({k for r in results for k in r if k.startswith("by_goal_")})
+    if kinds:  # pick-and-place: where the successes are
+        lines += ["", "Success per kind of goal (mean over seeds; per seed):", ""]
+        for variant in args.variants:
+            rows = [r for r in results if r["variant"] == variant]
+            parts = [f"{kind[len('by_goal_'):]} {np.mean([r.get(kind, np.nan) for r in rows]):.3f} "
+                     f"({', '.join(f'{r.get(kind, np.nan):.2f}' for r in rows)})" for kind in kinds]
+            if rows:
+                lines.append(f"- {variant}: {'; '.join(parts)}")
     return "\n".join(lines) + "\n"
 
 

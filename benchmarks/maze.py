@@ -85,6 +85,8 @@ def score_run(run_dir: Path, episodes: int, seed: int, wall_s: float, peak_gb: f
         "env_steps_per_s": score["env_steps"] / wall_s,
         "peak_rss_gb": float("nan") if peak_gb is None else peak_gb,
         "curve": read_curve(run_dir),
+        # pick-and-place: success per kind of goal (by_goal_air, by_goal_table)
+        **{f"by_goal_{kind}": part["success_rate"] for kind, part in score.get("success_by_goal", {}).items()},
     }
 
 

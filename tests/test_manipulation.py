@@ -206,6 +206,28 @@ def test_train_and_eval_through_the_cli(env_name, algo, tmp_path):
         assert Demonstration.load(run_dir / "demo.npz").success
     assert report["env"] == env_name and report["episodes"] == 2 and 0.0 <= report["success_rate"] <= 1.0
     assert 0.0 < report["subgoal_distance"] < 1.0
+    if env_name == "pick_and_place":  # success per kind of goal, which adds up to the whole
+        parts = report["success_by_goal"].values()
+        assert set(report["success_by_goal"]) <= {"air", "table"} and sum(p["episodes"] for p in parts) == 2
+        assert sum(p["episodes"] * p["success_rate"] for p in parts) / 2 == pytest.approx(report["success_rate"])
+    else:
+        assert "success_by_goal" not in report
+
+
+def test_pick_and_place_goals_are_told_apart_in_the_air_and_on_the_table():
+    """`dipper eval`'s kinds of pick-and-place goal: "air" exactly where the goal is over 1 cm above the
+    block's resting height; FetchPickAndPlace draws both kinds, about half each."""
+    task = TASKS["pick_and_place"]
+    env = task.make()
+    kinds = []
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        kinds.append(task.goal_kind(env, obs))
+        above = obs["desired_goal"][2] - obs["achieved_goal"][2]  # the block starts at rest
+        assert kinds[-1] == ("air" if above > 0.01 else "table") and (above > 0.01 or abs(above) < 1e-3)
+    env.close()
+    assert 10 <= kinds.count("air") <= 30
+    assert TASKS["push"].goal_kind is None
 
 
 @pytest.mark.parametrize("env_name", ENVS)

@@ -63,6 +63,16 @@ def pick_and_place_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
     return potential[:, 0] - potential[:, -1]
 
 
+AIR_GOAL = 0.01
+"""Metres above the block's resting height from which a pick-and-place goal is "in the air"."""
+
+
+def pick_and_place_goal_kind(env: gym.Env, obs: dict[str, np.ndarray]) -> str:
+    """"air" where the episode's goal is above the table (the block must be lifted), else "table"
+    (FetchPickAndPlace puts about half its goals in the air)."""
+    return "air" if float(obs["desired_goal"][2]) > env.unwrapped.height_offset + AIR_GOAL else "table"
+
+
 def kitchen_progress(env: gym.Env, achieved: np.ndarray) -> np.ndarray:
     """Per higher-level step, how much nearer the microwave is to open: hand to handle, then door (m)."""
     remaining = env.unwrapped.distance_to_open(achieved)  # (L, k + 1)
@@ -87,6 +97,9 @@ class TaskSpec:
     controller: bool = True
     """whether the env has a scripted controller (``demo_action``) to record a demonstration with: every
     task; on the maze only ``--algo dac`` uses it"""
+    goal_kind: Callable[[gym.Env, dict], str] | None = None
+    """the kind of an episode's goal from its first observation, for `dipper eval`'s success per kind
+    (pick-and-place: in the air or on the table); None where goals are of one kind"""
 
     @property
     def episode_steps(self) -> int:
@@ -105,6 +118,6 @@ TASKS: dict[str, TaskSpec] = {
     "maze": TaskSpec("maze", "dipper/FourRoomMaze-v0", 225, 15, 110, maze_progress),
     "push": TaskSpec("push", "dipper/FetchPush-v0", 50, 7, 0, push_progress, demo=True),
     "pick_and_place": TaskSpec("pick_and_place", "dipper/FetchPickAndPlace-v0", 50, 7, 0, pick_and_place_progress,
-                               demo=True),
+                               demo=True, goal_kind=pick_and_place_goal_kind),
     "kitchen": TaskSpec("kitchen", "dipper/KitchenMicrowave-v0", 225, 15, 0, kitchen_progress, demo=True),
 }

@@ -997,7 +997,8 @@ class Trainer:
 
     # -- evaluation -------------------------------------------------------------------------------
     def evaluate(self, episodes: int, seed: int, subgoals: str = "policy") -> dict[str, float]:
-        """Deterministic policies on held-out seeds: success rate and subgoal distance.
+        """Deterministic policies on held-out seeds: success rate and subgoal distance (and, for a task
+        with kinds of goal, the success rate per kind).
 
         ``subgoals="goal"`` replaces the higher level by the task's goal g* (clipped to the subgoal
         box) as every subgoal: the trained primitive alone, to tell what the higher level adds."""
@@ -1007,20 +1008,28 @@ class Trainer:
             raise ConfigError(f"--subgoals goal runs the SAC primitive alone; --algo {self.config.algo} has none "
                               "(use --subgoals policy)")
         env = self.task.make()
-        results = []
+        results, kinds = [], []
         self.subgoals_are_goal = subgoals == "goal"
         try:
             for i in range(episodes):
                 obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+                if self.task.goal_kind is not None:
+                    kinds.append(self.task.goal_kind(env, obs))
                 results.append(self.run_episode(env, obs, explore=False))
         finally:
             self.subgoals_are_goal = False
             env.close()
-        return {
+        report = {
             "success_rate": float(np.mean([e.success for e in results])),
             "subgoal_distance": float(np.mean([e.subgoal_distance(self.k) for e in results])),
             "episodes": episodes,
         }
+        if kinds:  # success per kind of goal (pick-and-place: in the air, on the table)
+            report["success_by_goal"] = {
+                kind: {"episodes": kinds.count(kind),
+                       "success_rate": float(np.mean([e.success for e, k in zip(results, kinds) if k == kind]))}
+                for kind in sorted(set(kinds))}
+        return report
 
     # -- checkpoints ------------------------------------------------------------------------------
     def state_dict(self) -> dict:
