@@ -214,6 +214,21 @@ def test_train_and_eval_through_the_cli(env_name, algo, tmp_path):
         assert "success_by_goal" not in report
 
 
+def test_demo_seed_picks_the_demonstration_and_bad_ones_are_refused(tmp_path):
+    """`--demo-seed 2`: pick-and-place's demonstration lifts the block to a goal 12 cm in the air (seed 0's
+    goal is on the table); a seed outside [0, 1000000) is refused before anything is written."""
+    run_dir = tmp_path / "lifted"
+    result = dipper("train", "--env", "pick_and_place", "--algo", "hier", "--steps", "49", "--demo-seed", "2",
+                    "--run-dir", str(run_dir), *SMALL)
+    assert result.returncode == 0, result.stderr
+    demo, default = Demonstration.load(run_dir / "demo.npz"), record_demo("pick_and_place")
+    assert demo.seed == 2 and demo.success and demo.desired_goal[2] - demo.achieved[0, 2] > 0.1
+    assert demo.achieved[:, 2].max() - demo.achieved[0, 2] > 0.1 > default.achieved[:, 2].max() - default.achieved[0, 2]
+    bad = dipper("train", "--env", "pick_and_place", "--demo-seed", "1000000", "--run-dir", str(tmp_path / "bad"), *SMALL)
+    assert bad.returncode == 2 and "--demo-seed must be in [0, 1000000)" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
 def test_pick_and_place_goals_are_told_apart_in_the_air_and_on_the_table():
     """`dipper eval`'s kinds of pick-and-place goal: "air" exactly where the goal is over 1 cm above the
     block's resting height; FetchPickAndPlace draws both kinds, about half each."""

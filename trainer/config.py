@@ -79,6 +79,10 @@ class TrainConfig:
     """total environment steps to train for (a rerun on the same folder continues to this many)"""
     seed: int = 0
     """seed of the environment, the networks and the teacher"""
+    demo_seed: int = 0
+    """reset seed of the one scripted demonstration (push, pick_and_place and kitchen; and dac's on the
+    maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
+    12 cm in the air"""
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
     minutes: float = 0.0
@@ -230,6 +234,8 @@ class TrainConfig:
         for name in ("minutes", "dpo_steps_per_label", "dpo_kl", "higher_updates", "n_batches"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
+        if not 0 <= self.demo_seed < 1_000_000:  # trainer.train.EVAL_SEED_BASE: held-out seeds start there
+            raise ConfigError(f"--demo-seed must be in [0, 1000000) (evaluation seeds start at 1000000); got {self.demo_seed}")
         if not 0 <= self.label_smoothing < 0.5:
             raise ConfigError(f"--label-smoothing must be in [0, 0.5); got {self.label_smoothing}")
         if not 0 <= self.hac_test_share <= 1:

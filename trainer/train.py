@@ -251,7 +251,10 @@ class Trainer:
         # behaviour cloning, on the demonstration's own hindsight-relabelled transitions)
         # (dpo-flat and raps train no SAC primitive to imitate in; dac imitates by its discriminator alone, on every task)
         wants_demo = (self.task.demo and self.trains_lower) or config.algo == "dac"
-        self.demo = record_demo(config.env) if wants_demo else None
+        try:
+            self.demo = record_demo(config.env, config.demo_seed) if wants_demo else None
+        except RuntimeError as exc:  # the scripted controller failed from that reset
+            raise ConfigError(f"{exc}: pick another --demo-seed") from None
         self.demo_buffer: HERBuffer | None = None
         if self.demo is not None:
             self.demo_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower, n_episodes=1)
