@@ -36,6 +36,8 @@ import psutil
 from _common import write_csv
 from maze import read_curve, score_run
 
+from trainer.config import NO_SAC_PRIMITIVE
+
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS: dict[str, list[str]] = {
     "dipper": [],  # the defaults (`dipper train --env E` with no other flags)
@@ -59,10 +61,6 @@ VARIANTS: dict[str, list[str]] = {
     "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
                "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
 }
-
-
-NO_PRIMITIVE = ("raps", "dpo-flat")
-"""Algos without a SAC primitive to score alone (``--goal-eval``)."""
 
 
 def variant_flags(variant: str) -> list[str]:
@@ -186,10 +184,13 @@ def score_cell(run_dir: Path, args: argparse.Namespace, wall: float, peak: float
     checkpoint's with the task's goal as every subgoal (`dipper eval --subgoals goal`: its primitive
     alone; nan for an algo without a SAC primitive), on the same seeds."""
     score = score_run(run_dir, args.final_eval_episodes, args.eval_seed, wall, peak)
-    algo = json.loads((run_dir / "config.json").read_text()).get("algo")
-    if score is not None and args.goal_eval and algo not in NO_PRIMITIVE:
+    if score is None or not args.goal_eval:
+        return score
+    score["goal_success_rate"] = float("nan")  # every cell has the column, measured or not
+    if json.loads((run_dir / "config.json").read_text()).get("algo") not in NO_SAC_PRIMITIVE:
         alone = score_run(run_dir, args.final_eval_episodes, args.eval_seed, wall, peak, subgoals="goal")
-        score["goal_success_rate"] = float("nan") if alone is None else alone["eval_success_rate"]
+        if alone is not None:
+            score["goal_success_rate"] = alone["eval_success_rate"]
     return score
 
 

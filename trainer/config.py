@@ -23,6 +23,9 @@ step, no branches or one-step twin exploration)."""
 ACTION_LEARNERS = ("dpo-flat",)
 """The algos whose DPO policy chooses primitive actions, not subgoals (§5's DPO-FLAT): no higher level,
 no SAC primitive; its segments carry every primitive step's state and action."""
+NO_SAC_PRIMITIVE = ("raps", *ACTION_LEARNERS)
+"""The algos without a goal-conditioned SAC primitive: raps' primitives are hand-written, dpo-flat's π
+acts itself (no lower-level SAC steps, no demonstration to imitate, no `dipper eval --subgoals goal`)."""
 PAIRLESS = ("flat", "dac")
 """The algos that form no preference pairs at all (no higher level a label could speak of): no
 twins, no branches, no segments, pairs or labels in the store."""

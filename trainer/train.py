@@ -29,6 +29,7 @@ from trainer.config import (
     CHECKPOINT,
     CONFIG,
     LABEL_LEARNERS,
+    NO_SAC_PRIMITIVE,
     PAIRLESS,
     SAC_HIGHER,
     ConfigError,
@@ -239,7 +240,7 @@ class Trainer:
         self.subgoal_high = np.asarray(unwrapped.subgoal_high, np.float32)
 
         self.acts = config.algo in ACTION_LEARNERS  # dpo-flat: a DPO policy over actions, no SAC primitive
-        self.trains_lower = not self.acts and config.algo != "raps"  # raps' primitives are hand-written
+        self.trains_lower = config.algo not in NO_SAC_PRIMITIVE  # raps' primitives are hand-written
         self.subgoals_are_goal = False  # `dipper eval --subgoals goal`: g* in place of the higher level
         # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1); dac's on its
         # discriminator's reward, whose range is not the sparse reward's (no target clamp)
@@ -1249,8 +1250,6 @@ def evaluate_run(run_dir: Path, episodes: int, seed: int, subgoals: str = "polic
     ``subgoals`` as ``Trainer.evaluate``'s."""
     if episodes <= 0:
         raise ConfigError(f"--episodes must be > 0; got {episodes}")
-    if subgoals not in EVAL_SUBGOALS:
-        raise ConfigError(f"unknown --subgoals {subgoals!r}; use one of: {', '.join(EVAL_SUBGOALS)}")
     trainer = load_run(run_dir)
     config = trainer.config
     try:
