@@ -1006,8 +1006,7 @@ class Trainer:
 
         ``subgoals="goal"`` replaces the higher level by the task's goal g* (clipped to the subgoal
         box) as every subgoal: the trained primitive alone, to tell what the higher level adds."""
-        if subgoals not in EVAL_SUBGOALS:
-            raise ConfigError(f"unknown --subgoals {subgoals!r}; use one of: {', '.join(EVAL_SUBGOALS)}")
+        check_subgoals(subgoals)
         if subgoals == "goal" and not self.trains_lower:
             raise ConfigError(f"--subgoals goal runs the SAC primitive alone; --algo {self.config.algo} has none "
                               "(use --subgoals policy)")
@@ -1245,11 +1244,18 @@ def load_run(run_dir: str | os.PathLike) -> Trainer:
     return trainer
 
 
+def check_subgoals(subgoals: str) -> None:
+    """Refuse a `dipper eval --subgoals` value that is not one of ``EVAL_SUBGOALS``."""
+    if subgoals not in EVAL_SUBGOALS:
+        raise ConfigError(f"unknown --subgoals {subgoals!r}; use one of: {', '.join(EVAL_SUBGOALS)}")
+
+
 def evaluate_run(run_dir: Path, episodes: int, seed: int, subgoals: str = "policy") -> dict:
     """`dipper eval`: a run folder's checkpoint on ``episodes`` held-out seeds (``seed`` picks them);
     ``subgoals`` as ``Trainer.evaluate``'s."""
     if episodes <= 0:
         raise ConfigError(f"--episodes must be > 0; got {episodes}")
+    check_subgoals(subgoals)  # before loading anything: the refusal is the only line written
     trainer = load_run(run_dir)
     config = trainer.config
     try:
