@@ -66,8 +66,9 @@ class TrainConfig:
     misses it the higher level gets a terminal transition with reward −k; no labels), raps (RAPS,
     Dalal et al. 2021: hier's higher SAC choosing a hand-written primitive and its arguments every k
     steps, trainer.raps: reach on the maze; gripper-reach, open, close on push and pick_and_place; reach,
-    grasp, lift, push, pull, rotate, open, close in the kitchen; no SAC primitive, no labels), oracle (maze only: a higher level that proposes a point 3 cells ahead on a shortest
-    path, to measure the primitive alone), flat (no higher level: single-level goal-conditioned
+    grasp, lift, push, pull, rotate, open, close in the kitchen; no SAC primitive, no labels), oracle
+    (maze only: a higher level that proposes a point 3 cells ahead on a shortest path, to measure the
+    primitive alone), flat (no higher level: single-level goal-conditioned
     SAC with hindsight relabelling, the primitive always chasing the task's goal g*, with the
     task's demonstration and imitation term where it has one; no pairs, labels or DPO) or dpo-flat
     (§5's DPO-FLAT: one tanh-Gaussian policy π(a | s, g*) over primitive actions, trained only by
