@@ -295,8 +295,7 @@ class KitchenMicrowaveEnv(gymnasium.Env):
         bar: the round bar turns in the grasp as the door swings). Each desired end-effector
         motion and orientation correction becomes joint velocities by ``arm_action``.
         """
-        d = self.data
-        ee = d.site_xpos[self._ee_site]
+        ee = self.end_effector()
         angle = self.door_angle()
         arc = -angle * self.handle_radius
         handle = self.handle_position(arc)
@@ -370,7 +369,7 @@ class KitchenMicrowaveEnv(gymnasium.Env):
     # ---------------------------------------------------------------- internals
 
     def _get_obs(self, kitchen_observation: np.ndarray) -> dict[str, np.ndarray]:
-        ee = self.data.site_xpos[self._ee_site].copy()
+        ee = self.end_effector()
         achieved = np.array([*ee, -self.door_angle() * self.handle_radius], np.float32)
         return {
             "observation": np.concatenate([kitchen_observation, ee]).astype(np.float32),
