@@ -244,10 +244,11 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
         lines += ["", "Success per kind of goal (mean over seeds; per seed):", ""]
         for variant in args.variants:
             rows = [r for r in results if r["variant"] == variant]
+            if not rows:
+                continue
             parts = [f"{kind[len('by_goal_'):]} {np.mean([r.get(kind, np.nan) for r in rows]):.3f} "
                      f"({', '.join(f'{r.get(kind, np.nan):.2f}' for r in rows)})" for kind in kinds]
-            if rows:
-                lines.append(f"- {variant}: {'; '.join(parts)}")
+            lines.append(f"- {variant}: {'; '.join(parts)}")
     return "\n".join(lines) + "\n"
 
 

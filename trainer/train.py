@@ -240,7 +240,7 @@ class Trainer:
         self.subgoal_high = np.asarray(unwrapped.subgoal_high, np.float32)
 
         self.acts = config.algo in ACTION_LEARNERS  # dpo-flat: a DPO policy over actions, no SAC primitive
-        self.trains_lower = config.algo not in NO_SAC_PRIMITIVE  # raps' primitives are hand-written
+        self.trains_lower = config.algo not in NO_SAC_PRIMITIVE  # raps' hand-written primitives; dpo-flat's π acts
         self.subgoals_are_goal = False  # `dipper eval --subgoals goal`: g* in place of the higher level
         # lower level: goal-conditioned SAC with hindsight relabelling (A.2.1); dac's on its
         # discriminator's reward, whose range is not the sparse reward's (no target clamp)
