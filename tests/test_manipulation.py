@@ -11,7 +11,8 @@ import torch
 
 from db import Segment, Store
 from trainer.config import TrainConfig
-from trainer.demos import Demonstration, record_demo
+from trainer.config import ConfigError
+from trainer.demos import Demonstration, grasped_state, record_demo
 from trainer.sac import SACConfig, Transition
 from trainer.tasks import TASKS
 from trainer.train import Trainer
@@ -125,6 +126,57 @@ def test_the_trainer_stores_the_demo_and_imitates_it(tmp_path):
     trainer.train_episode()
     assert len(trainer.lower_buffer) == 2 and trainer.env_steps == 49
     assert trainer.last_losses["lower_imitation_loss"] >= 0.0
+
+
+def test_the_grasped_state_holds_the_block_under_a_fresh_goal():
+    """--grasped-start's state: the demonstration's block held between closed fingers, lifted; installed
+    after a reset it keeps that reset's goal, the grasp holds while the fingers stay shut and the block
+    rises with the grip."""
+    state = grasped_state(record_demo("pick_and_place"))
+    env = TASKS["pick_and_place"].make()
+    unwrapped = env.unwrapped
+    goal = env.reset(seed=5)[0]["desired_goal"]
+    obs = unwrapped.restart_from(state)
+    rest = unwrapped.height_offset
+    grip, block = obs["observation"][:3], obs["achieved_goal"]
+    np.testing.assert_array_equal(obs["desired_goal"], goal)
+    assert block[2] > rest + 0.01 and np.linalg.norm(block - grip) < 0.02 and unwrapped.finger_width() < 0.055
+    for _ in range(5):  # fingers shut, grip still: the block stays up
+        obs = env.step(np.array([0, 0, 0, -1], np.float32))[0]
+    assert obs["achieved_goal"][2] > rest + 0.008
+    for _ in range(5):  # and goes up with the grip
+        obs = env.step(np.array([0, 0, 1, -1], np.float32))[0]
+    assert obs["achieved_goal"][2] > block[2] + 0.1 and np.linalg.norm(obs["achieved_goal"] - obs["observation"][:3]) < 0.03
+    env.close()
+    with pytest.raises(ConfigError, match="never lifts its block"):
+        grasped_state(record_demo("push"))
+
+
+def test_grasped_start_begins_that_share_of_training_twins_with_the_block_held(tmp_path):
+    def trainer(share: float, name: str) -> Trainer:
+        config = TrainConfig(env="pick_and_place", run_dir=str(tmp_path / name), grasped_start=share, n_batches=1,
+                             higher_hidden=32, higher_layers=1, higher_batch_size=8, torch_threads=1,
+                             lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10, demo_batch_size=16))
+        return Trainer(config, Store.for_run(tmp_path / name))
+
+    rest = TASKS["pick_and_place"].make().unwrapped.height_offset
+    held, fresh = trainer(1.0, "held"), trainer(0.0, "fresh")
+    demo = held.demo.achieved
+    first_lifted = demo[np.flatnonzero(demo[:, 2] - demo[0, 2] > 0.01)[0]]
+    goals = []
+    for _ in range(2):  # one same-start twin: both rollouts from the held block, under the twin's goal
+        episode = held.train_episode()
+        np.testing.assert_allclose(episode.achieved[0], first_lifted, atol=1e-6)
+        assert episode.achieved[0, 2] > rest + 0.01
+        goals.append(episode.desired_goal)
+        assert abs(fresh.train_episode().achieved[0, 2] - rest) < 1e-3
+    np.testing.assert_array_equal(goals[0], goals[1])
+    assert not np.allclose(goals[0], held.demo.desired_goal)  # the reset's goal, not the demonstration's
+    half = trainer(0.5, "half")
+    assert 0.4 < np.mean([half.draw_grasped() for _ in range(400)]) < 0.6
+    for bad, env, message in ((1.5, "pick_and_place", "in \\[0, 1\\]"), (0.5, "push", "drop it for --env push")):
+        with pytest.raises(ConfigError, match=message):
+            TrainConfig(env=env, grasped_start=bad).validate()
 
 
 def test_the_imitation_term_is_q_filtered():

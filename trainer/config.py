@@ -87,6 +87,11 @@ class TrainConfig:
     """reset seed of the one scripted demonstration (push, pick_and_place and kitchen; and dac's on the
     maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
     12 cm in the air"""
+    grasped_start: float = 0.0
+    """pick_and_place: share of training resets (each drawn afresh, a twin's two rollouts alike) that
+    start from the demonstration's first state with the block held and lifted (``trainer.demos.
+    grasped_state``), under the reset's own goal, as HER started half of its pick-and-place training
+    episodes with the box grasped; evaluation always starts from Fetch's own reset (0: never)"""
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
     minutes: float = 0.0
@@ -240,6 +245,11 @@ class TrainConfig:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if not 0 <= self.demo_seed < 1_000_000:  # trainer.train.EVAL_SEED_BASE: held-out seeds start there
             raise ConfigError(f"--demo-seed must be in [0, 1000000) (evaluation seeds start at 1000000); got {self.demo_seed}")
+        if not 0 <= self.grasped_start <= 1:
+            raise ConfigError(f"--grasped-start is a share of training resets, in [0, 1]; got {self.grasped_start}")
+        if self.grasped_start and self.env != "pick_and_place":
+            raise ConfigError(f"--grasped-start starts episodes with the block held, a pick_and_place state; drop it "
+                              f"for --env {self.env}")
         if not 0 <= self.label_smoothing < 0.5:
             raise ConfigError(f"--label-smoothing must be in [0, 0.5); got {self.label_smoothing}")
         if not 0 <= self.hac_test_share <= 1:

@@ -56,6 +56,26 @@ class Demonstration:
         return cls(**values)
 
 
+GRASP_LIFT = 0.01
+"""Metres above its starting height from which the demonstration's block counts as held and lifted."""
+
+
+def grasped_state(demo: Demonstration) -> np.ndarray:
+    """The physics state of the demonstration's first step with the block held: lifted more than
+    ``GRASP_LIFT`` above where it started (the pick-and-place controller lifts only what it holds).
+
+    ``--grasped-start`` starts a share of training episodes from it, as HER started half of its
+    pick-and-place training episodes from one recorded state with the box grasped (Andrychowicz et
+    al. 2017, §4.1). Raises ``ConfigError`` for a
+    demonstration that never lifts its block (push, the kitchen).
+    """
+    lifted = np.flatnonzero(demo.achieved[:, 2] - demo.achieved[0, 2] > GRASP_LIFT)
+    if len(lifted) == 0:
+        raise ConfigError(f"the {demo.env} demonstration never lifts its block, so it has no grasped state; "
+                          "--grasped-start is for pick_and_place")
+    return demo.replay_states[lifted[0]]
+
+
 def record_demo(env_name: str, seed: int = DEMO_SEED) -> Demonstration:
     """Roll the task's scripted controller for one training-length episode from ``seed``.
 

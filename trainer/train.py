@@ -38,7 +38,7 @@ from trainer.config import (
     unreadable_checkpoint,
 )
 from trainer.dac import Discriminator
-from trainer.demos import DEMO_FILE, record_demo
+from trainer.demos import DEMO_FILE, grasped_state, record_demo
 from trainer.higher import MazeEncoder, MazePlanner, RandomValue, SharedValue, SubgoalPolicy
 from trainer.losses import dipper_loss, feasibility_loss, preference_logit
 from trainer.raps import Primitives
@@ -256,6 +256,10 @@ class Trainer:
             self.demo = record_demo(config.env, config.demo_seed) if wants_demo else None
         except RuntimeError as exc:  # the scripted controller failed from that reset
             raise ConfigError(f"{exc}: pick another --demo-seed") from None
+        # --grasped-start: training resets that begin with the block held (the demonstration's state)
+        self.grasped_state: np.ndarray | None = None
+        if config.grasped_start > 0:
+            self.grasped_state = grasped_state(self.demo or record_demo(config.env, config.demo_seed))
         self.demo_buffer: HERBuffer | None = None
         if self.demo is not None:
             self.demo_buffer = self._buffer(self.task.episode_steps, action_dim, config.lower, n_episodes=1)
@@ -323,6 +327,7 @@ class Trainer:
         self.query_pool: list[tuple[Segment, Segment]] = []  # candidates of --query-ratio not yet decided
         # same-start pairing: the reset seed of the twin being rolled out and its first rollout's segments
         self.twin_seed: int | None = None
+        self.twin_grasped = False  # whether that twin starts from self.grasped_state
         self.twin_first: list[Segment] = []
         self.tb = None  # a torch.utils.tensorboard SummaryWriter when train() runs (run_dir/tb)
         self.last_dpo: dict[str, float] = {}
@@ -899,12 +904,22 @@ class Trainer:
 
     def reset_env(self) -> dict:
         """The next training reset: with same-start pairing, each reset seed is used twice in a row
-        (a twin), drawn below ``EVAL_SEED_BASE`` so training never sees an evaluation maze."""
+        (a twin), drawn below ``EVAL_SEED_BASE`` so training never sees an evaluation maze. With
+        ``--grasped-start`` a share of resets (a twin's both rollouts alike) then installs the
+        demonstration's grasped state under the reset's goal."""
         if self.config.pairing != "same-start" or self.pairless:
-            return self.env.reset()[0]
-        if self.twin_seed is None:
-            self.twin_seed = int(self.rng.integers(EVAL_SEED_BASE))
-        return self.env.reset(seed=self.twin_seed)[0]
+            obs, grasped = self.env.reset()[0], self.draw_grasped()
+        else:
+            if self.twin_seed is None:
+                self.twin_seed = int(self.rng.integers(EVAL_SEED_BASE))
+                self.twin_grasped = self.draw_grasped()
+            obs, grasped = self.env.reset(seed=self.twin_seed)[0], self.twin_grasped
+        return self.env.unwrapped.restart_from(self.grasped_state) if grasped else obs
+
+    def draw_grasped(self) -> bool:
+        """Whether the next reset starts with the block held (no draw without --grasped-start, so
+        runs without it keep their random streams)."""
+        return self.grasped_state is not None and bool(self.rng.random() < self.config.grasped_start)
 
     def twin_rollout(self, obs: dict) -> Episode:
         """A training rollout. With same-start pairing and ``--twin-noise common`` the primitive's

@@ -12,7 +12,7 @@ sparse reward and 0.05 success radius) that add what the DIPPER trainer needs:
   ``achieved_goal`` is the block position, ``desired_goal`` the goal;
 - ``subgoal_low`` / ``subgoal_high``: the box the higher level's subgoals (block positions) live in;
 - ``get_replay_state`` / ``set_replay_state``: the physics state (qpos, qvel) for clips; these
-  tasks have no per-episode context;
+  tasks have no per-episode context; ``restart_from(state)`` installs one under the reset's goal;
 - ``demo_action(obs)``: a scripted controller that reads the true state (privileged) and solves
   the task; ``trainer.demos`` records the one demonstration of §5 with it;
 - ``camera`` and ``_see_through`` for ``trainer.clips.ClipRenderer``.
@@ -116,6 +116,12 @@ class _DipperFetch:
         self.data.qpos[:] = state[: self.model.nq]
         self.data.qvel[:] = state[self.model.nq:]
         mujoco.mj_forward(self.model, self.data)
+
+    def restart_from(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Install a physics state under the goal the last reset drew; the observation there
+        (``--grasped-start``: a training episode begins with the block held)."""
+        self.set_replay_state(np.empty(0), self.goal, state)
+        return self._get_obs()
 
     def finger_width(self) -> float:
         """Opening between the fingers, metres (0 closed, 0.1 wide open)."""
