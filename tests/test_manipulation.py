@@ -10,8 +10,7 @@ import pytest
 import torch
 
 from db import Segment, Store
-from trainer.config import TrainConfig
-from trainer.config import ConfigError
+from trainer.config import ConfigError, TrainConfig
 from trainer.demos import Demonstration, grasped_state, record_demo
 from trainer.sac import SACConfig, Transition
 from trainer.tasks import TASKS

@@ -66,8 +66,8 @@ def grasped_state(demo: Demonstration) -> np.ndarray:
 
     ``--grasped-start`` starts a share of training episodes from it, as HER started half of its
     pick-and-place training episodes from one recorded state with the box grasped (Andrychowicz et
-    al. 2017, §4.1). Raises ``ConfigError`` for a
-    demonstration that never lifts its block (push, the kitchen).
+    al. 2017, §4.1). Raises ``ConfigError`` for a demonstration that never lifts its block (push,
+    the kitchen).
     """
     lifted = np.flatnonzero(demo.achieved[:, 2] - demo.achieved[0, 2] > GRASP_LIFT)
     if len(lifted) == 0:
