@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from _common import near_cell  # noqa: E402
 from trainer.teacher import TeacherConfig  # noqa: E402
-from trainer.train import EVAL_SEED_BASE, load_run  # noqa: E402
+from trainer.train import eval_reset_seed, load_run  # noqa: E402
 
 EQUAL = TeacherConfig().equal_threshold
 
@@ -68,7 +68,7 @@ def study(run_dir: Path, episodes: int, horizons: list[int], seed: int) -> dict:
     longest = max(horizons)
     wins = {h: {name: [0, 0, 0] for name in ("waypoint", "near", "oracle-all")} for h in horizons}  # beat, lose, states
     for i in range(episodes):
-        obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+        obs, _ = env.reset(seed=eval_reset_seed(seed, i))
         unwrapped = env.unwrapped
         goal_of = lambda o: o["desired_goal"]  # noqa: E731
         waypoint_of = lambda o: trainer.oracle_subgoal(o, env)  # noqa: E731

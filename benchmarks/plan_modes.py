@@ -25,7 +25,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from trainer.train import EVAL_SEED_BASE, ORACLE_CELLS, load_run  # noqa: E402
+from trainer.train import ORACLE_CELLS, eval_reset_seed, load_run  # noqa: E402
 
 
 def modes(run_dir: Path, episodes: int, seed: int, oracle: bool = False) -> dict:
@@ -42,7 +42,7 @@ def modes(run_dir: Path, episodes: int, seed: int, oracle: bool = False) -> dict
 
     trainer.propose_subgoal = recording
     for i in range(episodes):
-        obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+        obs, _ = env.reset(seed=eval_reset_seed(seed, i))
         seen.clear()
         episode = trainer.run_episode(env, obs, explore=False)
         maze = env.unwrapped

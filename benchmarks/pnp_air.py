@@ -45,7 +45,7 @@ def air_episodes(run_dir: Path, episodes: int, seed: int, near: float, touch: fl
     """The run's air-goal episodes among the first ``episodes`` held-out resets of ``seed``, counted by kind."""
     import torch
 
-    from trainer.train import EVAL_SEED_BASE, load_run
+    from trainer.train import eval_reset_seed, load_run
 
     torch.set_num_threads(1)
     trainer = load_run(run_dir)
@@ -56,7 +56,7 @@ def air_episodes(run_dir: Path, episodes: int, seed: int, near: float, touch: fl
     counts, lifts = dict.fromkeys(KINDS, 0), []
     try:
         for i in range(episodes):
-            obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)  # Trainer.evaluate's resets
+            obs, _ = env.reset(seed=eval_reset_seed(seed, i))  # Trainer.evaluate's resets
             if trainer.task.goal_kind(env, obs) != "air":
                 continue
             episode = trainer.run_episode(env, obs, explore=False)

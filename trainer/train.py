@@ -51,6 +51,13 @@ from trainer.teacher import ScriptedTeacher
 REPLAY = "replay.npz"  # the hindsight buffers, beside the checkpoint (streamed, never pickled)
 METRICS = "metrics.csv"
 EVAL_SEED_BASE = 1_000_000  # evaluation mazes come from seeds training never resets with
+
+
+def eval_reset_seed(seed: int, i: int) -> int:
+    """The reset seed of the i-th held-out episode of `dipper eval --seed SEED` (``Trainer.evaluate``)."""
+    return EVAL_SEED_BASE + seed * 10_000 + i
+
+
 EVAL_SUBGOALS = ("policy", "goal")
 """`dipper eval --subgoals`: the higher level's subgoals, or the task's goal g* as every subgoal."""
 TEACHER_NAME = "scripted-teacher"
@@ -1030,7 +1037,7 @@ class Trainer:
         self.subgoals_are_goal = subgoals == "goal"
         try:
             for i in range(episodes):
-                obs, _ = env.reset(seed=EVAL_SEED_BASE + seed * 10_000 + i)
+                obs, _ = env.reset(seed=eval_reset_seed(seed, i))
                 if self.task.goal_kind is not None:
                     kinds.append(self.task.goal_kind(env, obs))
                 results.append(self.run_episode(env, obs, explore=False))
