@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from trainer.config import ConfigError, TrainConfig, task_defaults
+from trainer.config import ConfigError, TrainConfig, task_defaults, task_switches
 from trainer.teacher import TeacherConfig
 
 EXIT_USAGE = 2
@@ -27,7 +27,8 @@ def train(config: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()
     """Train the hierarchy on a task with a scripted teacher; resumes from --run-dir's checkpoint.
 
     The defaults depend on --env and --algo (``trainer.config.task_defaults``): on the maze a label
-    learner gets the plan π_U and branch pairs; `dipper train --env ENV --algo ALGO --help` shows them."""
+    learner gets the plan π_U and branch pairs, on pick_and_place half the training resets start with
+    the block held (--grasped-start 0.5); `dipper train --env ENV --algo ALGO --help` shows them."""
     from trainer.train import train as run_training
 
     trainer = run_training(config)
@@ -510,30 +511,12 @@ def plot(sweep_dir: Annotated[str, tyro.conf.Positional]) -> None:
     print(json.dumps({"written": [str(path) for path in written]}))
 
 
-def _switches(args: list[str]) -> tuple[dict[str, str], dict[str, object]]:
-    """The --env and --algo given in ``args`` and the flags ``task_defaults`` depends on, read
-    before tyro parses them (the defaults it shows and fills in depend on them)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for name in ("env", "algo", "higher_arch", "pairing", "segment_length"):
-        parser.add_argument(f"--{name.replace('_', '-')}", f"--{name}", dest=name)
-    known, _ = parser.parse_known_args(args)
-    given: dict[str, object] = {k: v for k, v in vars(known).items() if v is not None and k not in ("env", "algo")}
-    if "segment_length" in given:
-        try:
-            given["segment_length"] = int(given["segment_length"])
-        except ValueError:
-            pass  # tyro refuses it with its own message
-    return {k: getattr(known, k) for k in ("env", "algo") if getattr(known, k) is not None}, given
-
-
 def _with_task_defaults(command, args: list[str]):
     """``command`` (train or serve) with its config's default replaced by the task's defaults."""
     import types
 
     base = command.__defaults__[0]
-    chosen, given = _switches(args)
+    chosen, given = task_switches(args)
     defaults = task_defaults(chosen.get("env", base.env), chosen.get("algo", base.algo), given, base)
     copy = types.FunctionType(command.__code__, command.__globals__, command.__name__,
                               (defaults, *command.__defaults__[1:]), command.__closure__)

@@ -314,7 +314,11 @@ BRANCH_KEYS = ("pairing", "branch_against", "branch_near", "branch_candidates", 
     ("maze", "hier", {}, PLAIN),  # HIER's π_U is SAC's: the plan π_U and branch pairs are DIPPER's
     ("maze", "dipper-reparam", {}, PLAIN),  # its feasibility gradient needs a reparameterised draw
     ("maze", "dpo-flat", {}, PLAIN),  # it proposes no subgoals
-    ("push", "dipper-feasible", {}, PLAIN),
+    ("push", "dipper-feasible", {}, {**PLAIN, "grasped_start": 0.0}),
+    # pick-and-place: half the training resets start with the block held, for every algo (HER's setting)
+    ("pick_and_place", "dipper-feasible", {}, {**PLAIN, "grasped_start": 0.5}),
+    ("pick_and_place", "hier", {}, {**PLAIN, "grasped_start": 0.5}),
+    ("pick_and_place", "raps", {"higher_arch": "mlp"}, {"grasped_start": 0.5}),
     ("maze", "dipper-feasible", {"higher_arch": "mlp"}, PLAIN),
     # an explicit pairing or segment length keeps the plan π_U and leaves the branch settings out
     ("maze", "dipper-feasible", {"pairing": "same-start"},
@@ -347,6 +351,16 @@ def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_pa
     shown = dipper("train", "--env", "maze", *flags, "--help")
     assert shown.returncode == 0
     assert f"(default: {expected['pairing']})" in shown.stdout  # --help shows the defaults that apply
+
+
+@pytest.mark.parametrize(("flags", "expected"), [([], 0.5), (["--algo", "hier"], 0.5), (["--grasped-start", "0"], 0.0)])
+def test_dipper_train_on_pick_and_place_starts_half_its_resets_grasped_unless_told(flags, expected, tmp_path):
+    run_dir = tmp_path / "run"
+    result = dipper("train", "--env", "pick_and_place", "--steps", "0", "--run-dir", str(run_dir), "--eval-episodes", "1",
+                    "--lower.hidden", "32", "--lower.layers", "1", "--higher-hidden", "32", "--higher-layers", "1",
+                    "--torch-threads", "1", *flags)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((run_dir / "config.json").read_text())["grasped_start"] == expected
 
 
 def test_the_command_line_picks_the_offscreen_backend_before_anything_imports_mujoco():

@@ -23,6 +23,16 @@ def sweep_args(out: Path, seeds: str = "0,1") -> list[str]:
             "--out", str(out), "--final-eval-episodes", "2", "--", *SMALL]
 
 
+def episode_steps(config: dict) -> int:
+    """Env steps of one of a cell's maze episodes: 225, and with branch pairs (the maze default of a
+    label learner) each branch step's candidates' k steps from the saved state."""
+    from trainer.tasks import TASKS
+
+    maze = TASKS["maze"]
+    branches = config["branches_per_episode"] * config["branch_candidates"] if config["pairing"] == "branch" else 0
+    return maze.episode_steps + branches * maze.subgoal_period
+
+
 def run(args: list[str], capsys) -> tuple[int, str, str]:
     """`dipper ARGS`: its exit status, standard output and standard error."""
     try:
@@ -78,14 +88,18 @@ def test_sweep_trains_every_cell_into_its_own_run_folder(swept):
         # env__algo__seed plus the hash of the flags after --, the same for every cell
         assert re.fullmatch(rf"maze__{row['algo']}__{row['seed']}__[0-9a-f]{{8}}", row["run_dir"])
         assert row["overrides"] == " ".join(SMALL)
-        assert int(row["env_steps"]) == STEPS
+        config = json.loads((out / row["run_dir"] / "config.json").read_text())
+        assert (config["algo"], config["seed"], config["lower"]["hidden"]) == (row["algo"], int(row["seed"]), 32)
+        # the maze's task defaults, as `dipper train --env maze --algo ALGO` fills them in
+        assert (config["higher_arch"], config["pairing"]) == (("plan", "branch") if row["algo"] == "dipper" else
+                                                              ("mlp", "same-start"))
+        episode = episode_steps(config)  # two episodes: 225 steps each, 255 with the branch's
+        assert int(row["env_steps"]) == 2 * episode >= STEPS
         assert 0.0 <= float(row["success_rate"]) <= 1.0 and int(row["eval_episodes"]) == 2
         assert 0.0 < float(row["subgoal_distance"]) < 1.0  # metres on a 0.6 m maze
         assert int(row["labels"]) >= 0 and float(row["wall_time_s"]) > 0
-        config = json.loads((out / row["run_dir"] / "config.json").read_text())
-        assert (config["algo"], config["seed"], config["lower"]["hidden"]) == (row["algo"], int(row["seed"]), 32)
         with (out / row["run_dir"] / "metrics.csv").open() as handle:
-            assert [int(m["env_steps"]) for m in csv.DictReader(handle)] == [225, 450]  # the per-cell curve
+            assert [int(m["env_steps"]) for m in csv.DictReader(handle)] == [episode, 2 * episode]  # the per-cell curve
     score = json.loads((out / rows[0]["run_dir"] / "score.json").read_text())
     assert score["success_rate"] == float(rows[0]["success_rate"]) and score["seed"] == 77  # held-out eval seed
 
@@ -118,7 +132,8 @@ def test_a_failed_cell_is_reported_and_the_others_finish(swept, capsys):
     new = results(out)
     assert sorted((r["algo"], int(r["seed"])) for r in new) == [
         ("dipper", 0), ("dipper", 1), ("dipper", 2), ("hier", 0), ("hier", 1)]
-    assert int(next(r for r in new if r["seed"] == "2")["env_steps"]) == STEPS
+    seed_2 = next(r for r in new if r["seed"] == "2")
+    assert int(seed_2["env_steps"]) == 2 * episode_steps(json.loads((out / seed_2["run_dir"] / "config.json").read_text()))
     now = tree_digest(out)
     assert all(now[name] == digest for name, digest in finished.items() if name not in ("sweep.json", "results.csv"))
 
@@ -237,3 +252,32 @@ def test_wall_time_adds_up_every_resumed_run(tmp_path):
     lines += [f"{steps},{wall},{(steps - start) / wall}" for (steps, wall), start in zip(rows, starts)]
     (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
     assert training_wall_time(tmp_path) == pytest.approx(20.0 + 8.0)
+
+
+def test_cells_get_their_tasks_defaults_and_print_the_command_that_trains_them(tmp_path):
+    """A sweep cell starts from what `dipper train --env ENV --algo ALGO` fills in (the maze's plan
+    π_U and branch pairs for a label learner), flags after -- win, and its logged `dipper train`
+    flags rebuild exactly its config."""
+    import tyro
+
+    from trainer.config import TrainConfig, task_defaults, task_switches
+    from trainer.sweep import SweepRequest, plan, train_flags
+
+    def cells(extra):
+        request = SweepRequest(envs=["maze", "push"], algos=["dipper", "hier"], seeds=[0], steps=1000, minutes=0.0,
+                               grid=[], extra=extra, out=tmp_path / "s", cpus_per_run=1, eval_episodes=3, eval_seed=77)
+        configs = {(cell.env, cell.algo): config for cell, config in plan(request)}
+        for config in configs.values():
+            flags = train_flags(config)
+            rebuilt = tyro.cli(TrainConfig, args=flags, default=task_defaults(config.env, config.algo, task_switches(flags)[1]))
+            assert rebuilt.to_dict() == config.to_dict(), flags
+        return configs
+
+    def arch_pairing(config):
+        return config.higher_arch, config.pairing, config.query_selection
+
+    plain = cells([])
+    assert arch_pairing(plain["maze", "dipper"]) == ("plan", "branch", "uncertain")
+    assert arch_pairing(plain["maze", "hier"]) == arch_pairing(plain["push", "dipper"]) == ("mlp", "same-start", "uniform")
+    assert arch_pairing(cells(["--pairing", "same-start"])["maze", "dipper"]) == ("plan", "same-start", "uniform")
+    assert arch_pairing(cells(["--higher-arch=mlp", "--alpha", "0.5"])["maze", "dipper"]) == ("mlp", "same-start", "uniform")

@@ -88,7 +88,7 @@ class TrainConfig:
     maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
     12 cm in the air"""
     grasped_start: float = 0.0
-    """pick_and_place: share of training resets (each drawn afresh, a twin's two rollouts alike) that
+    """pick_and_place (0.5 there by default, ``PNP_GRASPED``): share of training resets (each drawn afresh, a twin's two rollouts alike) that
     start from the demonstration's first state with the block held and lifted (``trainer.demos.
     grasped_state``), under the reset's own goal, as HER started half of its pick-and-place training
     episodes with the box grasped; evaluation always starts from Fetch's own reset (0: never)"""
@@ -371,15 +371,43 @@ from the saved state beside π_U's mode, k steps each, so a label compares subgo
 the 3 pairs a branch step makes, the one whose implied preference under π_U is nearest 0.5 is sent
 (active selection), so the labels last the run. Measured (README, eleventh round): 0.81 over 3 seeds
 in 45 minutes with about 650–830 labels, against 0.78 with every pair sent and 1,000 labels."""
+PNP_GRASPED = {"grasped_start": 0.5}
+"""pick_and_place's training resets by default, for every algo: half start with the block held and
+lifted (the demonstration's grasped state) under the reset's goal, as HER's did; evaluation starts from
+Fetch's own reset. Measured (README, sixteenth round): DIPPER 0.757 over 3 seeds in 60 minutes against
+0.570 without; its air goals 0.71 against 0.12."""
 PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ("dipper-reparam", *ACTION_LEARNERS))
 """The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised
 draw; dpo-flat proposes no subgoals)."""
 
 
+TASK_SWITCHES = ("higher_arch", "pairing", "segment_length")
+"""The flags a group of ``task_defaults`` depends on (a group is dropped when one asks for something else)."""
+
+
+def task_switches(args: list[str]) -> tuple[dict[str, str], dict[str, object]]:
+    """The --env and --algo given in ``args`` and the ``TASK_SWITCHES`` flags given, read before tyro
+    parses them (the defaults it shows and fills in depend on them)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    for name in ("env", "algo", *TASK_SWITCHES):
+        parser.add_argument(f"--{name.replace('_', '-')}", f"--{name}", dest=name)
+    known, _ = parser.parse_known_args(args)
+    given: dict[str, object] = {k: v for k, v in vars(known).items() if v is not None and k not in ("env", "algo")}
+    if "segment_length" in given:
+        try:
+            given["segment_length"] = int(given["segment_length"])
+        except ValueError:
+            pass  # tyro refuses it with its own message
+    return {k: getattr(known, k) for k in ("env", "algo") if getattr(known, k) is not None}, given
+
+
 def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
                   base: TrainConfig | None = None) -> TrainConfig:
     """The defaults of `dipper train --env ENV --algo ALGO` (``base``'s other fields): on the maze, a
-    label learner gets ``MAZE_PLAN`` and ``MAZE_BRANCH``; every other task and algo, the dataclass's.
+    label learner gets ``MAZE_PLAN`` and ``MAZE_BRANCH``; on pick_and_place every algo gets
+    ``PNP_GRASPED``; every other task and algo, the dataclass's.
 
     ``given`` holds the flags the user passed that a group depends on (``higher_arch``, ``pairing``,
     ``segment_length``): a group is left out when one of them asks for something else (for example
@@ -388,6 +416,8 @@ def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
     """
     given = given or {}
     config = dataclasses.replace(base or TrainConfig(), env=env, algo=algo)
+    if env == "pick_and_place":
+        return dataclasses.replace(config, **PNP_GRASPED)
     if env != "maze" or algo not in PLAN_LEARNERS or given.get("higher_arch", "plan") != "plan":
         return config
     changes = dict(MAZE_PLAN)

@@ -194,9 +194,13 @@ def _tyro_reason(text: str) -> str:
     return " ".join(" ".join(lines[1:4]).split()) or "unparsable"
 
 
-def base_config(request: SweepRequest) -> TrainConfig:
-    """The `dipper train` config every cell starts from: the defaults and the flags after --."""
+def base_config(request: SweepRequest, cell: Cell) -> TrainConfig:
+    """The config a cell starts from: what `dipper train --env ENV --algo ALGO` fills in given the
+    cell's overrides (``task_defaults``; a grid point's --segment-length can drop a group), and the
+    flags after --."""
     import tyro
+
+    from trainer.config import task_defaults, task_switches
 
     for flag in request.extra:
         name = flag.lstrip("-").partition("=")[0].replace("-", "_")
@@ -205,14 +209,15 @@ def base_config(request: SweepRequest) -> TrainConfig:
     messages = io.StringIO()
     try:
         with contextlib.redirect_stderr(messages), contextlib.redirect_stdout(messages):
-            return tyro.cli(TrainConfig, args=list(request.extra), prog="dipper train")
+            return tyro.cli(TrainConfig, args=list(request.extra), prog="dipper train",
+                            default=task_defaults(cell.env, cell.algo, task_switches(cell.overrides)[1]))
     except SystemExit:
         raise ConfigError(f"the flags after -- are not `dipper train` flags ({_tyro_reason(messages.getvalue())}); "
                           "fix them (see `dipper train --help`)") from None
 
 
-def cell_config(base: TrainConfig, cell: Cell, request: SweepRequest) -> TrainConfig:
-    config = TrainConfig.from_dict(base.to_dict())
+def cell_config(cell: Cell, request: SweepRequest) -> TrainConfig:
+    config = base_config(request, cell)
     config.env, config.algo, config.seed = cell.env, cell.algo, cell.seed
     config.steps, config.minutes = request.steps, request.minutes
     config.run_dir = str(request.out / cell.name)
@@ -248,13 +253,12 @@ def plan(request: SweepRequest) -> list[tuple[Cell, TrainConfig]]:
         raise ConfigError(f"--final-eval-episodes must be > 0; got {request.eval_episodes}")
     if request.out.exists() and not request.out.is_dir():
         raise ConfigError(f"--out {request.out} is a file; give a folder (made if missing) for the sweep's run folders")
-    base = base_config(request)
     cells = []
     points = itertools.product(*[[(name, value) for value in values] for name, values in request.grid])
     for point in points:
         for env, algo, seed in itertools.product(request.envs, request.algos, request.seeds):
             cell = Cell(env, algo, seed, tuple(point), tuple(request.extra))
-            config = cell_config(base, cell, request)
+            config = cell_config(cell, request)
             try:
                 config.validate()
             except ConfigError as exc:
@@ -328,17 +332,21 @@ def train_cell(config: dict, request: dict) -> bool:
 
 
 def train_flags(config: TrainConfig) -> list[str]:
-    """The `dipper train` flags that differ from the defaults: the command that trains this cell."""
-    default, flags = TrainConfig().to_dict(), []
+    """The `dipper train` flags that train this cell: each field that differs from the dataclass's
+    default or from its task's (``task_defaults``; a field equal to both is the same whichever
+    group `dipper train` fills in)."""
+    from trainer.config import task_defaults
 
-    def walk(mine: dict, theirs: dict, prefix: str) -> None:
+    default, task, flags = TrainConfig().to_dict(), task_defaults(config.env, config.algo).to_dict(), []
+
+    def walk(mine: dict, theirs: dict, tasks: dict, prefix: str) -> None:
         for name, value in mine.items():
             if isinstance(value, dict):
-                walk(value, theirs[name], f"{prefix}{name}.")
-            elif value != theirs[name] or name in ("env", "algo", "seed", "steps", "run_dir"):
+                walk(value, theirs[name], tasks[name], f"{prefix}{name}.")
+            elif value != theirs[name] or value != tasks[name] or name in ("env", "algo", "seed", "steps", "run_dir"):
                 flags.extend([field_flag(prefix + name), str(value)])
 
-    walk(config.to_dict(), default, "")
+    walk(config.to_dict(), default, task, "")
     return flags
 
 
