@@ -335,18 +335,22 @@ def test_task_defaults_depend_on_the_task_the_algo_and_the_switches_given(env, a
     config.validate()  # no default contradicts a flag given
 
 
+def saved_config_of_a_small_run(env: str, run_dir, flags: list[str]) -> dict:
+    """The config.json of `dipper train --env ENV --steps 0 FLAGS` with small networks."""
+    result = dipper("train", "--env", env, "--steps", "0", "--run-dir", str(run_dir), "--eval-episodes", "1",
+                    "--lower.hidden", "32", "--lower.layers", "1", "--higher-hidden", "32", "--higher-layers", "1",
+                    "--torch-threads", "1", *flags)
+    assert result.returncode == 0, result.stderr
+    return json.loads((run_dir / "config.json").read_text())
+
+
 @pytest.mark.parametrize(("flags", "expected"), [
     ([], RECIPE),
     (["--algo", "hier"], PLAIN),
     (["--pairing=same-start"], {**RECIPE, **{k: PLAIN[k] for k in BRANCH_KEYS}, "pairing": "same-start"}),
 ])
 def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_path):
-    run_dir = tmp_path / "run"
-    result = dipper("train", "--env", "maze", "--steps", "0", "--run-dir", str(run_dir), "--eval-episodes", "1",
-                    "--lower.hidden", "32", "--lower.layers", "1", "--higher-hidden", "32", "--higher-layers", "1",
-                    "--torch-threads", "1", *flags)
-    assert result.returncode == 0, result.stderr
-    saved = json.loads((run_dir / "config.json").read_text())
+    saved = saved_config_of_a_small_run("maze", tmp_path / "run", flags)
     assert {k: saved[k] for k in expected} == expected
     shown = dipper("train", "--env", "maze", *flags, "--help")
     assert shown.returncode == 0
@@ -355,12 +359,7 @@ def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_pa
 
 @pytest.mark.parametrize(("flags", "expected"), [([], 0.5), (["--algo", "hier"], 0.5), (["--grasped-start", "0"], 0.0)])
 def test_dipper_train_on_pick_and_place_starts_half_its_resets_grasped_unless_told(flags, expected, tmp_path):
-    run_dir = tmp_path / "run"
-    result = dipper("train", "--env", "pick_and_place", "--steps", "0", "--run-dir", str(run_dir), "--eval-episodes", "1",
-                    "--lower.hidden", "32", "--lower.layers", "1", "--higher-hidden", "32", "--higher-layers", "1",
-                    "--torch-threads", "1", *flags)
-    assert result.returncode == 0, result.stderr
-    assert json.loads((run_dir / "config.json").read_text())["grasped_start"] == expected
+    assert saved_config_of_a_small_run("pick_and_place", tmp_path / "run", flags)["grasped_start"] == expected
 
 
 def test_the_command_line_picks_the_offscreen_backend_before_anything_imports_mujoco():
