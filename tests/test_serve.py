@@ -114,8 +114,14 @@ def test_serve_label_train_kill_and_resume(tmp_path):
 def trainer_children(server: subprocess.Popen) -> list:
     import psutil
 
-    return [child for child in psutil.Process(server.pid).children()
-            if "spawn_main" in " ".join(child.cmdline()) and child.status() != psutil.STATUS_ZOMBIE]
+    children = []
+    for child in psutil.Process(server.pid).children():
+        try:
+            if child.status() != psutil.STATUS_ZOMBIE and "spawn_main" in " ".join(child.cmdline()):
+                children.append(child)
+        except (psutil.ZombieProcess, psutil.NoSuchProcess):
+            pass  # it died (a killed trainer not yet reaped) between the listing and the question
+    return children
 
 
 @pytest.mark.slow
