@@ -88,10 +88,11 @@ class TrainConfig:
     maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
     12 cm in the air"""
     grasped_start: float = 0.0
-    """pick_and_place (0.5 there by default, ``PNP_GRASPED``): share of training resets (each drawn afresh, a twin's two rollouts alike) that
-    start from the demonstration's first state with the block held and lifted (``trainer.demos.
-    grasped_state``), under the reset's own goal, as HER started half of its pick-and-place training
-    episodes with the box grasped; evaluation always starts from Fetch's own reset (0: never)"""
+    """pick_and_place (0.5 there by default, ``PNP_GRASPED``): share of training resets (each drawn
+    afresh, a twin's two rollouts alike) that start from the demonstration's first state with the block
+    held and lifted (``trainer.demos.grasped_state``), under the reset's own goal, as HER started half
+    of its pick-and-place training episodes with the box grasped; evaluation always starts from Fetch's
+    own reset (0: never)"""
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
     minutes: float = 0.0
@@ -375,7 +376,7 @@ PNP_GRASPED = {"grasped_start": 0.5}
 """pick_and_place's training resets by default, for every algo: half start with the block held and
 lifted (the demonstration's grasped state) under the reset's goal, as HER's did; evaluation starts from
 Fetch's own reset. Measured (README, sixteenth round): DIPPER 0.757 over 3 seeds in 60 minutes against
-0.570 without; its air goals 0.71 against 0.12."""
+0.570 without; its air goals 0.52 against 0.13 (means over the same seeds)."""
 PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ("dipper-reparam", *ACTION_LEARNERS))
 """The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised
 draw; dpo-flat proposes no subgoals)."""

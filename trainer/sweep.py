@@ -202,10 +202,6 @@ def base_config(request: SweepRequest, cell: Cell) -> TrainConfig:
 
     from trainer.config import task_defaults, task_switches
 
-    for flag in request.extra:
-        name = flag.lstrip("-").partition("=")[0].replace("-", "_")
-        if flag.startswith("--") and name in SWEEP_FLAGS:
-            raise ConfigError(f"{flag} after --: the sweep sets {name} itself; use {SWEEP_FLAGS[name]} instead")
     messages = io.StringIO()
     try:
         with contextlib.redirect_stderr(messages), contextlib.redirect_stdout(messages):
@@ -253,6 +249,10 @@ def plan(request: SweepRequest) -> list[tuple[Cell, TrainConfig]]:
         raise ConfigError(f"--final-eval-episodes must be > 0; got {request.eval_episodes}")
     if request.out.exists() and not request.out.is_dir():
         raise ConfigError(f"--out {request.out} is a file; give a folder (made if missing) for the sweep's run folders")
+    for flag in request.extra:
+        name = flag.lstrip("-").partition("=")[0].replace("-", "_")
+        if flag.startswith("--") and name in SWEEP_FLAGS:
+            raise ConfigError(f"{flag} after --: the sweep sets {name} itself; use {SWEEP_FLAGS[name]} instead")
     cells = []
     points = itertools.product(*[[(name, value) for value in values] for name, values in request.grid])
     for point in points:
