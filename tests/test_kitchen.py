@@ -8,7 +8,8 @@ import imageio
 import numpy as np
 import pytest
 
-from trainer.demos import Demonstration, record_demo
+from trainer.config import ConfigError, TrainConfig
+from trainer.demos import Demonstration, grasped_state, record_demo
 from trainer.envs.kitchen import GOAL_ANGLE, SUCCESS_ANGLE_TOLERANCE
 from trainer.tasks import TASKS
 from dipper_cli import small_flags, train_then_eval
@@ -93,6 +94,29 @@ def test_the_scripted_controller_opens_the_door_from_every_seed(demo):
     np.testing.assert_array_equal(env.compute_reward(demo.achieved, demo.desired_goal, {}) == 0.0, opened)
     np.testing.assert_array_equal(demo.action, record_demo("kitchen", 0).action)
     assert np.all(env.subgoal_low <= demo.achieved) and np.all(demo.achieved <= env.subgoal_high)
+
+
+def test_the_grasped_state_holds_the_handle_and_the_demonstration_opens_the_door_from_it(demo):
+    """--grasped-start's kitchen state: the demonstration's hand closed on the handle, the door pulled
+    1 cm; installed after any reset it gives that state's observation, and the controller goes on
+    from it to open the door."""
+    env = TASK.make()
+    env.reset(seed=5)
+    unwrapped = env.unwrapped
+    state = grasped_state(demo)
+    obs = unwrapped.restart_from(state)
+    achieved = obs["achieved_goal"]
+    assert 0.01 < achieved[3] < 0.03  # pulled 1 cm of arc, far from open
+    assert np.linalg.norm(achieved[:3] - unwrapped.handle_position(achieved[3])) < 0.03  # the hand at the handle
+    assert unwrapped.finger_opening() < 0.06  # closed on the bar (0.08 wide open)
+    np.testing.assert_allclose(obs["observation"][:9], state[:9], atol=0.02)  # FrankaKitchen's noisy joint reading
+    np.testing.assert_allclose(obs["observation"][59:], achieved[:3])
+    for _ in range(40):
+        obs, _, _, _, info = env.step(unwrapped.demo_action(obs))
+    assert info["is_success"]
+    TrainConfig(env="kitchen", grasped_start=0.5).validate()
+    with pytest.raises(ConfigError, match="drop it for --env maze"):
+        TrainConfig(env="maze", grasped_start=0.5).validate()
 
 
 def test_the_teacher_ranks_the_demo_above_a_random_rollout(demo):

@@ -147,7 +147,7 @@ def test_the_grasped_state_holds_the_block_under_a_fresh_goal():
         obs = env.step(np.array([0, 0, 1, -1], np.float32))[0]
     assert obs["achieved_goal"][2] > block[2] + 0.1 and np.linalg.norm(obs["achieved_goal"] - obs["observation"][:3]) < 0.03
     env.close()
-    with pytest.raises(ConfigError, match="never lifts its block"):
+    with pytest.raises(ConfigError, match="never holds and moves an object"):
         grasped_state(record_demo("push"))
 
 

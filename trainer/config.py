@@ -31,6 +31,8 @@ PAIRLESS = ("flat", "dac")
 twins, no branches, no segments, pairs or labels in the store."""
 ANCHORS = ("goal", "state", "none")
 TEACHERS = ("scripted", "none")
+GRASPED_TASKS = tuple(name for name, task in TASKS.items() if task.held_axis is not None)
+"""The tasks whose demonstration holds an object, where ``--grasped-start`` can start from it."""
 CHOICES = {  # the flags that take one of a few words
     "algo": ALGOS,
     "subgoal_anchor": ANCHORS,
@@ -88,11 +90,11 @@ class TrainConfig:
     maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
     12 cm in the air"""
     grasped_start: float = 0.0
-    """pick_and_place (0.5 there by default, ``PNP_GRASPED``): share of training resets (each drawn
-    afresh, a twin's two rollouts alike) that start from the demonstration's first state with the block
-    held and lifted (``trainer.demos.grasped_state``), under the reset's own goal, as HER started half
-    of its pick-and-place training episodes with the box grasped; evaluation always starts from Fetch's
-    own reset (0: never)"""
+    """pick_and_place (0.5 there by default, ``PNP_GRASPED``) and the kitchen: share of training resets
+    (each drawn afresh, a twin's two rollouts alike) that start from the demonstration's first state
+    holding its object (``trainer.demos.grasped_state``: the block held and lifted; the door's handle
+    held and pulled 1 cm), under the reset's own goal, as HER started half of its pick-and-place
+    training episodes with the box grasped; evaluation always starts from the env's own reset (0: never)"""
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
     minutes: float = 0.0
@@ -248,9 +250,9 @@ class TrainConfig:
             raise ConfigError(f"--demo-seed must be in [0, 1000000) (evaluation seeds start at 1000000); got {self.demo_seed}")
         if not 0 <= self.grasped_start <= 1:
             raise ConfigError(f"--grasped-start is a share of training resets, in [0, 1]; got {self.grasped_start}")
-        if self.grasped_start and self.env != "pick_and_place":
-            raise ConfigError(f"--grasped-start starts episodes with the block held, a pick_and_place state; drop it "
-                              f"for --env {self.env}")
+        if self.grasped_start and self.env not in GRASPED_TASKS:
+            raise ConfigError(f"--grasped-start starts episodes with the demonstration's object held, which only "
+                              f"{' and '.join(GRASPED_TASKS)} have; drop it for --env {self.env}")
         if not 0 <= self.label_smoothing < 0.5:
             raise ConfigError(f"--label-smoothing must be in [0, 0.5); got {self.label_smoothing}")
         if not 0 <= self.hac_test_share <= 1:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.config import ConfigError
+from trainer.config import GRASPED_TASKS, ConfigError
 
 DEMO_SEED = 0
 """Reset seed of the demonstration episode (evaluation seeds start at 1,000,000, so it is never one)."""
@@ -57,23 +57,29 @@ class Demonstration:
 
 
 GRASP_LIFT = 0.01
-"""Metres above its starting height from which the demonstration's block counts as held and lifted."""
+"""Metres the demonstration's held object must have moved along the task's ``held_axis`` (the block
+lifted, the door's handle pulled) for its state to count as holding it."""
 
 
 def grasped_state(demo: Demonstration) -> np.ndarray:
-    """The physics state of the demonstration's first step with the block held: lifted more than
-    ``GRASP_LIFT`` above where it started (the pick-and-place controller lifts only what it holds).
+    """The physics state of the demonstration's first step holding its object: moved more than
+    ``GRASP_LIFT`` from where it started along the task's ``held_axis`` (pick-and-place: the block
+    lifted, which the controller does only with it grasped; the kitchen: the door pulled 1 cm by the
+    hand closed on its handle).
 
     ``--grasped-start`` starts a share of training episodes from it, as HER started half of its
     pick-and-place training episodes from one recorded state with the box grasped (Andrychowicz et
-    al. 2017, §4.1). Raises ``ConfigError`` for a demonstration that never lifts its block (push,
-    the kitchen).
+    al. 2017, §4.1). Raises ``ConfigError`` for a task where nothing is held (push) or a
+    demonstration that never moves its object.
     """
-    lifted = np.flatnonzero(demo.achieved[:, 2] - demo.achieved[0, 2] > GRASP_LIFT)
-    if len(lifted) == 0:
-        raise ConfigError(f"the {demo.env} demonstration never lifts its block, so it has no grasped state; "
-                          "--grasped-start is for pick_and_place")
-    return demo.replay_states[lifted[0]]
+    from trainer.tasks import TASKS
+
+    axis = TASKS[demo.env].held_axis
+    held = [] if axis is None else np.flatnonzero(demo.achieved[:, axis] - demo.achieved[0, axis] > GRASP_LIFT)
+    if len(held) == 0:
+        raise ConfigError(f"the {demo.env} demonstration never holds and moves an object, so it has no grasped "
+                          f"state; --grasped-start is for {', '.join(GRASPED_TASKS)}")
+    return demo.replay_states[held[0]]
 
 
 def record_demo(env_name: str, seed: int = DEMO_SEED) -> Demonstration:

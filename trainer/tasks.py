@@ -100,6 +100,11 @@ class TaskSpec:
     goal_kind: Callable[[gym.Env, dict], str] | None = None
     """the kind of an episode's goal from its first observation, for `dipper eval`'s success per kind
     (pick-and-place: in the air or on the table); None where goals are of one kind"""
+    held_axis: int | None = None
+    """the achieved-goal coordinate that moves only while the demonstration holds its object
+    (pick-and-place: the block's height; the kitchen: the door's arc): ``--grasped-start`` starts from
+    the demonstration's first state where it has moved (``trainer.demos.grasped_state``); None where
+    nothing is held (the maze, push)"""
 
     @property
     def episode_steps(self) -> int:
@@ -118,6 +123,7 @@ TASKS: dict[str, TaskSpec] = {
     "maze": TaskSpec("maze", "dipper/FourRoomMaze-v0", 225, 15, 110, maze_progress),
     "push": TaskSpec("push", "dipper/FetchPush-v0", 50, 7, 0, push_progress, demo=True),
     "pick_and_place": TaskSpec("pick_and_place", "dipper/FetchPickAndPlace-v0", 50, 7, 0, pick_and_place_progress,
-                               demo=True, goal_kind=pick_and_place_goal_kind),
-    "kitchen": TaskSpec("kitchen", "dipper/KitchenMicrowave-v0", 225, 15, 0, kitchen_progress, demo=True),
+                               demo=True, goal_kind=pick_and_place_goal_kind, held_axis=2),
+    "kitchen": TaskSpec("kitchen", "dipper/KitchenMicrowave-v0", 225, 15, 0, kitchen_progress, demo=True,
+                        held_axis=3),
 }

@@ -258,6 +258,13 @@ class KitchenMicrowaveEnv(gymnasium.Env):
         mujoco.mj_forward(self.model, self.data)
         self.kitchen.robot_env._last_robot_qpos = self.data.qpos[:9].copy()
 
+    def restart_from(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Install a physics state and return FrankaKitchen's (noisy) observation there
+        (``--grasped-start``: a training episode begins with the hand holding the door's handle)."""
+        self.set_replay_state(np.empty(0), self.goal, state)
+        robot_obs = self.kitchen.robot_env._get_obs()
+        return self._get_obs(self.kitchen._get_obs(robot_obs)["observation"])
+
     def use_clip_geometry(self) -> None:
         """Draw the arm's links with their collision meshes instead of their visual ones.
 
