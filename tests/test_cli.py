@@ -319,6 +319,12 @@ BRANCH_KEYS = ("pairing", "branch_against", "branch_near", "branch_candidates", 
     ("pick_and_place", "dipper-feasible", {}, {**PLAIN, "grasped_start": 0.5}),
     ("pick_and_place", "hier", {}, {**PLAIN, "grasped_start": 0.5}),
     ("pick_and_place", "raps", {"higher_arch": "mlp"}, {"grasped_start": 0.5}),
+    # the kitchen: more SAC updates and grasped starts for every algo, a narrow π_U start for DIPPER's
+    ("kitchen", "dipper-feasible", {}, {**PLAIN, "n_batches": 90, "grasped_start": 0.5, "higher_init_log_std": -3.0}),
+    ("kitchen", "dipper-no-v", {}, {"n_batches": 90, "grasped_start": 0.5, "higher_init_log_std": -3.0}),
+    ("kitchen", "hier", {}, {**PLAIN, "n_batches": 90, "grasped_start": 0.5}),
+    ("kitchen", "dpo-flat", {}, {"n_batches": 90, "higher_init_log_std": -1.0}),
+    ("push", "hier", {}, {"n_batches": 20, "higher_init_log_std": -1.0}),
     ("maze", "dipper-feasible", {"higher_arch": "mlp"}, PLAIN),
     # an explicit pairing or segment length keeps the plan π_U and leaves the branch settings out
     ("maze", "dipper-feasible", {"pairing": "same-start"},
@@ -360,6 +366,11 @@ def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_pa
 @pytest.mark.parametrize(("flags", "expected"), [([], 0.5), (["--algo", "hier"], 0.5), (["--grasped-start", "0"], 0.0)])
 def test_dipper_train_on_pick_and_place_starts_half_its_resets_grasped_unless_told(flags, expected, tmp_path):
     assert saved_config_of_a_small_run("pick_and_place", tmp_path / "run", flags)["grasped_start"] == expected
+
+
+def test_dipper_train_on_the_kitchen_uses_its_recipe_unless_told(tmp_path):
+    saved = saved_config_of_a_small_run("kitchen", tmp_path / "run", ["--n-batches", "30"])
+    assert (saved["n_batches"], saved["grasped_start"], saved["higher_init_log_std"]) == (30, 0.5, -3.0)
 
 
 def test_the_command_line_picks_the_offscreen_backend_before_anything_imports_mujoco():

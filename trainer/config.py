@@ -90,7 +90,7 @@ class TrainConfig:
     maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
     12 cm in the air"""
     grasped_start: float = 0.0
-    """pick_and_place (0.5 there by default, ``PNP_GRASPED``) and the kitchen: share of training resets
+    """pick_and_place and the kitchen (0.5 on both by default, ``PNP_GRASPED``, ``KITCHEN_RECIPE``): share of training resets
     (each drawn afresh, a twin's two rollouts alike) that start from the demonstration's first state
     holding its object (``trainer.demos.grasped_state``: the block held and lifted; the door's handle
     held and pulled 1 cm), under the reset's own goal, as HER started half of its pick-and-place
@@ -216,7 +216,8 @@ class TrainConfig:
     """share of labelled pairs kept out of DPO to measure π_U's implied-preference accuracy (their
     segments are in no training pair)"""
     n_batches: int = 20
-    """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle of batch 1024; 20 of batch 256 here)"""
+    """lower-level SAC gradient steps per episode (A.2.1: 10 per cycle of batch 1024; 20 of batch 256 here;
+    90 on the kitchen by default, ``KITCHEN_RECIPE``)"""
     lower: SACConfig = dataclasses.field(default_factory=SACConfig)
     """the lower-level primitive (A.2.1 but for its CPU sizes)"""
     teacher_model: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
@@ -379,6 +380,17 @@ PNP_GRASPED = {"grasped_start": 0.5}
 lifted (the demonstration's grasped state) under the reset's goal, as HER's did; evaluation starts from
 Fetch's own reset. Measured (README, sixteenth round): DIPPER 0.757 over 3 seeds in 60 minutes against
 0.570 without; its air goals 0.52 against 0.13 (means over the same seeds)."""
+KITCHEN_RECIPE = {"n_batches": 90, "grasped_start": 0.5}
+"""The kitchen's training by default, for every algo: 90 SAC batches an episode (0.4 per env step,
+pick-and-place's 20 per 49 steps; 20 gives 0.09 on the kitchen's 225-step episodes) and half the
+training resets with the hand on the handle (the demonstration's grasped state); a label learner's π_U
+also starts narrow about the goal (``KITCHEN_NARROW``). Measured (README, seventeenth round): the three
+together open the door on every held-out seed after 14 minutes on 3 seeds of 3; 60 minutes of
+``--n-batches 90`` alone, and 15 minutes of it with grasped starts, 0.00."""
+KITCHEN_NARROW = {"higher_init_log_std": -3.0}
+"""The kitchen's π_U start for label learners: log σ −3 about the goal, so the first subgoals are near
+g* and the primitive's training episodes look like the evaluation's (−1 asks for points all over the
+4-D box, most of which the arm cannot reach from where it is)."""
 PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ("dipper-reparam", *ACTION_LEARNERS))
 """The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised
 draw; dpo-flat proposes no subgoals)."""
@@ -410,7 +422,8 @@ def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
                   base: TrainConfig | None = None) -> TrainConfig:
     """The defaults of `dipper train --env ENV --algo ALGO` (``base``'s other fields): on the maze, a
     label learner gets ``MAZE_PLAN`` and ``MAZE_BRANCH``; on pick_and_place every algo gets
-    ``PNP_GRASPED``; every other task and algo, the dataclass's.
+    ``PNP_GRASPED``; on the kitchen every algo gets ``KITCHEN_RECIPE`` and a subgoal-proposing label
+    learner ``KITCHEN_NARROW`` too; every other task and algo, the dataclass's.
 
     ``given`` holds the flags the user passed that a group depends on (``higher_arch``, ``pairing``,
     ``segment_length``): a group is left out when one of them asks for something else (for example
@@ -421,6 +434,9 @@ def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
     config = dataclasses.replace(base or TrainConfig(), env=env, algo=algo)
     if env == "pick_and_place":
         return dataclasses.replace(config, **PNP_GRASPED)
+    if env == "kitchen":
+        narrow = KITCHEN_NARROW if algo in LABEL_LEARNERS and algo not in ACTION_LEARNERS else {}
+        return dataclasses.replace(config, **KITCHEN_RECIPE, **narrow)
     if env != "maze" or algo not in PLAN_LEARNERS or given.get("higher_arch", "plan") != "plan":
         return config
     changes = dict(MAZE_PLAN)
