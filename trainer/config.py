@@ -90,11 +90,12 @@ class TrainConfig:
     maze): pick_and_place's seed 0 has its goal on the table (the block carried 3 cm up), seed 2 has it
     12 cm in the air"""
     grasped_start: float = 0.0
-    """pick_and_place and the kitchen (0.5 on both by default, ``PNP_GRASPED``, ``KITCHEN_RECIPE``): share of training resets
-    (each drawn afresh, a twin's two rollouts alike) that start from the demonstration's first state
-    holding its object (``trainer.demos.grasped_state``: the block held and lifted; the door's handle
-    held and pulled 1 cm), under the reset's own goal, as HER started half of its pick-and-place
-    training episodes with the box grasped; evaluation always starts from the env's own reset (0: never)"""
+    """pick_and_place and the kitchen (0.5 on both by default, ``PNP_GRASPED``, ``KITCHEN_RECIPE``):
+    share of training resets (each drawn afresh, a twin's two rollouts alike) that start from the
+    demonstration's first state holding its object (``trainer.demos.grasped_state``: the block held
+    and lifted; the door's handle held and pulled 1 cm), under the reset's own goal, as HER started half
+    of its pick-and-place training episodes with the box grasped; evaluation always starts from the
+    env's own reset (0: never)"""
     run_dir: str = ""
     """run folder for the checkpoint, metrics and the SQLite store (default runs/{env}__{algo}__{seed})"""
     minutes: float = 0.0
