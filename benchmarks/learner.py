@@ -122,6 +122,11 @@ def main() -> None:
     parser.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
                         help="train nothing: summarise and plot into --out the cells already scored in these "
                              "earlier --out folders (their ENV.csv and run folders), e.g. one sweep run in two parts")
+    parser.add_argument("--record", type=Path, metavar="DIR",
+                        help="also write into DIR what --collect reads (ENV.csv, each cell's metrics.csv and "
+                             "config.json) with the summary, the plot and how it was run (record.json): tens of kB "
+                             "to commit under benchmarks/records/, so that seeds run in different sessions, on "
+                             "machines whose run folders are gone, can be merged later with --collect")
     parser.add_argument("extra", nargs="*", help="more `dipper train` flags for every cell, after --")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
@@ -129,6 +134,8 @@ def main() -> None:
         results = collect(args.collect, args.env)
         args.variants = list(dict.fromkeys(r["variant"] for r in results))
         report(results, args)
+        if args.record:
+            record(results, args)
         return
 
     for variant in args.variants:
@@ -159,8 +166,9 @@ def main() -> None:
                 if cell["score"].done():
                     del running[name]
                     if (score := cell["score"].result()) is not None:
-                        results.append({"env": args.env, "variant": cell["variant"], "seed": cell["seed"], **score})
-                        print(json.dumps({k: v for k, v in results[-1].items() if k != "curve"}), flush=True)
+                        results.append({"env": args.env, "variant": cell["variant"], "seed": cell["seed"], **score,
+                                        "run_dir": cell["run_dir"]})
+                        print(json.dumps(table_row(results[-1])), flush=True)
                 continue
             if process.poll() is None:
                 try:
@@ -177,6 +185,8 @@ def main() -> None:
             cell["score"] = scoring.submit(score_cell, cell["run_dir"], args, wall, cell["peak"])
 
     report(results, args)
+    if args.record:
+        record(results, args)
 
 
 def score_cell(run_dir: Path, args: argparse.Namespace, wall: float, peak: float) -> dict | None:
@@ -205,14 +215,45 @@ def collect(folders: list[Path], env: str) -> list[dict]:
             for row in csv.DictReader(handle):
                 cell = {k: (v if k in ("env", "variant") else float(v)) for k, v in row.items()}
                 cell["seed"] = int(cell["seed"])
-                cell["curve"] = read_curve(folder / cell_name(env, cell["variant"], cell["seed"]))
+                cell["run_dir"] = folder / cell_name(env, cell["variant"], cell["seed"])
+                cell["curve"] = read_curve(cell["run_dir"])
                 results.append(cell)
     return results
 
 
+def table_row(result: dict) -> dict:
+    """A cell's row of ENV.csv: its scores, without its curve and folder."""
+    return {k: v for k, v in result.items() if k not in ("curve", "run_dir")}
+
+
+def record(results: list[dict], args: argparse.Namespace) -> None:
+    """``--record DIR``: a folder ``--collect`` reads (ENV.csv and each cell's metrics.csv and config.json),
+    with the summary, the plot and record.json (the command, the commit, the machine), small enough to commit."""
+    dest = args.record
+    dest.mkdir(parents=True, exist_ok=True)
+    for suffix in (".csv", "_summary.md", ".png"):
+        shutil.copy2(args.out / f"{args.env}{suffix}", dest / f"{args.env}{suffix}")
+    for result in results:
+        cell = dest / result["run_dir"].name
+        cell.mkdir(exist_ok=True)
+        for name in ("metrics.csv", "config.json"):
+            if (result["run_dir"] / name).exists() and (result["run_dir"] / name).resolve() != (cell / name).resolve():
+                shutil.copy2(result["run_dir"] / name, cell / name)
+    commit = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
+                            text=True).stdout.strip()
+    sources = [json.loads((folder / "record.json").read_text()) for folder in (args.collect or [])
+               if (folder / "record.json").exists()]  # merged records keep how each part was run
+    (dest / "record.json").write_text(json.dumps({
+        "command": ["python", "benchmarks/learner.py", *sys.argv[1:]], "commit": commit or None,
+        "recorded_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "cpus": psutil.cpu_count(),
+        "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
+        "cells": [f"{r['variant']} seed {r['seed']}" for r in results], "sources": sources}, indent=2) + "\n")
+    print(f"recorded {len(results)} cells in {dest} (merge later with --collect {dest} ...)")
+
+
 def report(results: list[dict], args: argparse.Namespace) -> None:
     """ENV.csv, ENV_summary.md (printed) and ENV.png in --out."""
-    write_csv(args.out / f"{args.env}.csv", [{k: v for k, v in r.items() if k != "curve"} for r in results])
+    write_csv(args.out / f"{args.env}.csv", [table_row(r) for r in results])
     summary = summarise(results, args)
     (args.out / f"{args.env}_summary.md").write_text(summary)
     print(summary)
