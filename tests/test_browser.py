@@ -479,7 +479,7 @@ def test_the_page_says_whether_the_clips_start_alike_and_keeps_researcher_figure
         assert page.locator("#help").evaluate("d => d.open") is False
         wait_until_answerable(page)
         page.keyboard.press("s")
-        page.wait_for_function(f"() => document.getElementById('pair-context').textContent.startsWith('Both')",
+        page.wait_for_function("() => document.getElementById('pair-context').textContent.startsWith('Both')",
                                timeout=20_000)
         assert page.text_content("#pair-context") == ("Both clips start from the same maze, the same start and the same "
                                                       "goal: only what the learner chose differs.")
