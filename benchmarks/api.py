@@ -1,6 +1,7 @@
 """The labelling API under load, and the time from `dipper serve` to the first labelable pair.
 
-Starts the real `dipper serve` (its trainer at the default configuration) on a fresh run folder,
+Starts the real `dipper serve` (its trainer at the default configuration but ``--max-pairs-waiting
+0``, as ``benchmarks/soak.py``) on a fresh run folder,
 times how long until `GET /api/pairs/next` first hands out a pair, then adds enough pairs to the
 store for the load (straight into SQLite, so the load measures the API, not the trainer's pace),
 and runs 32 concurrent scripted labellers on loopback for a fixed time: each asks for a pair and
@@ -40,7 +41,10 @@ import uvloop
 from _common import write_csv
 
 ROOT = Path(__file__).resolve().parent.parent
-TRAINER_FLAGS = ["--torch-threads", "1"]  # the default trainer, leaving a core to the web app
+# the default trainer, leaving a core to the web app; --max-pairs-waiting 0 keeps the pairs added for
+# the load waiting (with the default cap the trainer retires all but its newest few at its next
+# feedback round, and the labellers then mostly get 204s: the load would measure the trainer's pace)
+TRAINER_FLAGS = ["--torch-threads", "1", "--max-pairs-waiting", "0"]
 STATUS_POLL_SECONDS = 0.02
 PICKUP_WAIT_SECONDS = 30.0  # after the load, how long to wait for the trainer to read the last labels
 

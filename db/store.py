@@ -44,7 +44,10 @@ WANT_EVERY_SECONDS = 1.0  # ``want_pairs`` writes the demand at most this often 
 _PAIRS_AFTER = (select(PAIRS.c.id, PAIRS.c.segment_1_id, PAIRS.c.segment_2_id)
                 .where(PAIRS.c.id > bindparam("after")).order_by(PAIRS.c.id))
 _RETIRED_SINCE = (select(PAIRS.c.id, PAIRS.c.retired_at)
-                  .where(PAIRS.c.retired_at.is_not(None), PAIRS.c.retired_at >= bindparam("since")))
+                  .where(PAIRS.c.retired_at.is_not(None), PAIRS.c.retired_at > bindparam("since")))
+"""Retirements after the newest one read: each retirement's instant is later than every earlier one's
+(``Store.retire_waiting``), so nothing is missed and nothing read again (re-reading the newest
+instant's rows, as ``>=`` would, fetched every pair of a large retirement on every read)."""
 _STANDING = LABELS.c.retracted_at.is_(None)  # a label that was not undone
 _ACTIVE = PAIRS.c.retired_at.is_(None)  # a pair that was not retired
 _UNLABELLED = ~exists().where(LABELS.c.pair_id == PAIRS.c.id, _STANDING)  # a pair with no standing label
@@ -227,9 +230,16 @@ class Store:
     def retire_waiting(self, keep: int, now: dt.datetime | None = None) -> int:
         """Retire the pairs waiting for a first answer (none yet, not retired) but the ``keep``
         newest: nobody new is shown them (an annotator holding one may still answer it); nothing is
-        deleted. Returns how many were retired (``--max-pairs-waiting``: people label the current policy)."""
+        deleted. Returns how many were retired (``--max-pairs-waiting``: people label the current policy).
+
+        Their ``retired_at`` is ``now``, or 1 µs after the newest earlier retirement where the clock
+        stood still or stepped back, so retirements' instants increase strictly, in commit order
+        (the read of the newest one and the write share a transaction), which ``_RETIRED_SINCE`` relies on."""
         now = as_utc(now) if now is not None else utcnow()
         with self.engine.begin() as connection:
+            newest = connection.execute(select(func.max(PAIRS.c.retired_at))).scalar()
+            if newest is not None and as_utc(newest) >= now:
+                now = as_utc(newest) + dt.timedelta(microseconds=1)
             old = connection.execute(select(PAIRS.c.id).where(_ACTIVE, _UNLABELLED).order_by(PAIRS.c.id.desc())
                                      .offset(keep)).scalars().all()
             if not old:
@@ -402,7 +412,7 @@ class Store:
             retired = connection.execute(_RETIRED_SINCE, {"since": self._retired_since}).all()
         queue.add_pairs(pairs)
         queue.add_labels((pair_id, annotator) for _, pair_id, annotator in labels)
-        if retired:  # (read again from the newest retired_at on: a retirement of the same instant is not missed)
+        if retired:
             queue.retire(pair_id for pair_id, _ in retired)
             self._retired_since = max(as_utc(moment) for _, moment in retired)
         if labels:

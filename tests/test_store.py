@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import build_segment
+import db.store as store_module
 from db import DuplicateLabelError, Segment, Store, UnknownPairError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -213,6 +214,37 @@ def test_retired_pairs_go_to_nobody_new_and_stay_in_the_store(tmp_path, clock):
         rows = connection.execute("SELECT id, retired_at IS NOT NULL FROM pairs ORDER BY id").fetchall()
     assert rows == [(pair_ids[0], 0), (pair_ids[1], 1), (pair_ids[2], 1), (pair_ids[3], 0), (pair_ids[4], 0)]
     assert [r.pair_id for r in trainer.label_records()] == [pair_ids[0], pair_ids[1]]
+    server.close()
+    trainer.close()
+
+
+def test_retirements_at_one_instant_are_each_read_once(tmp_path, clock):
+    """Two retirements stamped with the same clock reading (a clock that stands still) get strictly
+    later instants, so the server reads each retired pair once: none missed, none fetched again on
+    later reads (re-reading a large retirement on every read made each `next` cost its size)."""
+    rng = np.random.default_rng(7)
+    server, trainer = Store.for_run(tmp_path), Store.for_run(tmp_path)
+    ids = trainer.add_segments([build_segment(rng) for _ in range(12)])
+    pair_ids = trainer.add_pairs([(ids[2 * i], ids[2 * i + 1]) for i in range(4)])
+    assert server.next_pair("alice", now=clock.now).pair_id == pair_ids[0]  # the server knows the 4 pairs
+    stood_still = clock.now
+    assert trainer.retire_waiting(keep=2, now=stood_still) == 2  # pairs 1 and 2 of 4
+    clock.advance(0.1)
+    time.sleep(0.06)  # past READ_EVERY_SECONDS: the server reads the first retirement
+    assert server.next_pair("bob", now=clock.now).pair_id == pair_ids[2]
+    later = trainer.add_pairs([(ids[8], ids[9]), (ids[10], ids[11])])
+    assert trainer.retire_waiting(keep=1, now=stood_still) == 3  # pairs 3 (bob's), 4 and 5 of 6, at the same reading
+    with closing(sqlite3.connect(tmp_path / "dipper.db")) as connection:
+        stamps = [row[0] for row in connection.execute(
+            "SELECT retired_at FROM pairs WHERE retired_at IS NOT NULL ORDER BY retired_at, id")]
+    assert len(stamps) == 5 and stamps[0] == stamps[1] < stamps[2] == stamps[3] == stamps[4]  # one instant each, increasing
+    time.sleep(0.06)
+    # the newest pair waits for carol; bob may still answer his
+    assert server.next_pair("carol", now=clock.now).pair_id == later[1]
+    assert server.next_pair("dave", now=clock.now) is None
+    assert server.next_pair("bob", now=clock.now).pair_id == pair_ids[2]
+    with server.engine.connect() as connection:  # what a later read would fetch of the retirements: nothing
+        assert connection.execute(store_module._RETIRED_SINCE, {"since": server._retired_since}).all() == []
     server.close()
     trainer.close()
 
