@@ -233,8 +233,9 @@ class Store:
         deleted. Returns how many were retired (``--max-pairs-waiting``: people label the current policy).
 
         Their ``retired_at`` is ``now``, or 1 µs after the newest earlier retirement where the clock
-        stood still or stepped back, so retirements' instants increase strictly, in commit order
-        (the read of the newest one and the write share a transaction), which ``_RETIRED_SINCE`` relies on."""
+        stood still or stepped back, so retirements' instants increase strictly, in commit order (the read
+        of the newest one and the write share a transaction, and the trainer is the one process that
+        retires), which ``_RETIRED_SINCE`` relies on."""
         now = as_utc(now) if now is not None else utcnow()
         with self.engine.begin() as connection:
             newest = connection.execute(select(func.max(PAIRS.c.retired_at))).scalar()
