@@ -1,8 +1,7 @@
 """The labelling API under load, and the time from `dipper serve` to the first labelable pair.
 
-Starts the real `dipper serve` (its trainer at the default configuration but ``--max-pairs-waiting
-0``, as ``benchmarks/soak.py``) on a fresh run folder,
-times how long until `GET /api/pairs/next` first hands out a pair, then adds enough pairs to the
+Starts the real `dipper serve` (its trainer at the default configuration but
+``--max-pairs-waiting 0``, as ``benchmarks/soak.py``) on a fresh run folder, times how long until `GET /api/pairs/next` first hands out a pair, then adds enough pairs to the
 store for the load (straight into SQLite, so the load measures the API, not the trainer's pace),
 and runs 32 concurrent scripted labellers on loopback for a fixed time: each asks for a pair and
 answers it, on its own keep-alive connection. Reports p50/p99 latency of both requests, durable
