@@ -263,7 +263,14 @@ def report(results: list[dict], args: argparse.Namespace) -> None:
 
 def summarise(results: list[dict], args: argparse.Namespace) -> str:
     rng = np.random.default_rng(0)
-    lines = [f"{args.env}, {args.minutes:g} min per cell, {args.jobs} cells at once, ≤ {args.label_budget} labels, "
+    if args.collect:  # merged cells: their own budgets (config.json), not this command's defaults
+        minutes = sorted({json.loads((r["run_dir"] / "config.json").read_text()).get("minutes", float("nan"))
+                          for r in results if (r["run_dir"] / "config.json").exists()})
+        budget = (f"{' / '.join(f'{m:g}' for m in minutes) or '?'} min per cell, merged from {len(args.collect)} "
+                  f"earlier run{'s' * (len(args.collect) > 1)} (cells at once: see each run's record.json)")
+    else:
+        budget = f"{args.minutes:g} min per cell, {args.jobs} cells at once"
+    lines = [f"{args.env}, {budget}, ≤ {args.label_budget} labels, "
              f"last checkpoint on {args.final_eval_episodes} held-out seeds; flags for all: "
              f"`{' '.join(args.extra) or '(defaults)'}`", "",
              "| variant | seeds | success mean | 95 % bootstrap CI | per seed | env steps (mean) | labels (mean) | "
