@@ -36,7 +36,7 @@ import psutil
 from _common import write_csv
 from maze import read_curve, score_run
 
-from trainer.config import NO_SAC_PRIMITIVE
+from trainer.config import LABEL_LEARNERS, NO_SAC_PRIMITIVE, TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS: dict[str, list[str]] = {
@@ -221,6 +221,17 @@ def collect(folders: list[Path], env: str) -> list[dict]:
     return results
 
 
+def learns_from_labels(result: dict) -> bool:
+    """Whether a cell's algo trains a policy on the labels (``LABEL_LEARNERS``; from its config.json, or
+    from the variant's flags when the folder is gone): the others' label counts are the teacher's answers
+    to pairs nothing learns from, so no label-efficiency figure is drawn or tabled for them."""
+    config = result["run_dir"] / "config.json"
+    if config.exists():
+        return json.loads(config.read_text()).get("algo") in LABEL_LEARNERS
+    flags = variant_flags(result["variant"])
+    return (flags[flags.index("--algo") + 1] if "--algo" in flags else TrainConfig.algo) in LABEL_LEARNERS
+
+
 def table_row(result: dict) -> dict:
     """A cell's row of ENV.csv: its scores, without its curve and folder."""
     return {k: v for k, v in result.items() if k not in ("curve", "run_dir")}
@@ -285,7 +296,7 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
         lines.append(f"| {variant} | {len(rows)} | {np.mean(success):.3f} | [{low:.3f}, {high:.3f}] | "
                      f"{', '.join(f'{s:.2f}' for s in success)} | {np.mean([r['env_steps'] for r in rows]):,.0f} | "
                      f"{np.mean([r['labels'] for r in rows]):,.0f} | "
-                     f"{', '.join(format(labels_to_reach(r['curve']), '.0f') for r in rows)} | "
+                     f"{', '.join(format(labels_to_reach(r['curve']), '.0f') if learns_from_labels(r) else '–' for r in rows)} | "
                      f"{np.mean([r['subgoal_distance'] for r in rows]):.3f} | {goal_column(rows)} |")
     kinds = sorted({k for r in results for k in r if k.startswith("by_goal_")})
     if kinds:  # pick-and-place: where the successes are
@@ -327,7 +338,7 @@ def plot(results: list[dict], path: Path, env: str) -> None:
         success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
         line, = success_ax.plot(grid, success.mean(0), label=f"{variant} (n={len(curves)})")
         success_ax.fill_between(grid, success.min(0), success.max(0), color=line.get_color(), alpha=0.2)
-        no_labels = variant.startswith(("hier", "hac", "raps", "dac", "flat", "oracle"))  # learners without a π_U trained on labels
+        no_labels = not learns_from_labels(next(r for r in results if r["variant"] == variant))
         for r in ([] if no_labels else (r for r in results if r["variant"] == variant)):  # label efficiency
             rows = [row for row in r["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
             labels_ax.plot([row["labels"] for row in rows], [row["eval_success_rate"] for row in rows],
