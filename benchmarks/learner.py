@@ -324,6 +324,7 @@ def plot(results: list[dict], path: Path, env: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, (success_ax, labels_ax, accuracy_ax) = plt.subplots(1, 3, figsize=(16, 4))
     for variant in dict.fromkeys(r["variant"] for r in results):
@@ -354,6 +355,8 @@ def plot(results: list[dict], path: Path, env: str) -> None:
     accuracy_ax.set(xlabel="env steps", ylabel="held-out pair accuracy of π_U's implied preference", ylim=(0, 1),
                     title="one line per seed")
     accuracy_ax.axhline(0.5, color="grey", lw=0.5)
+    for ax in (success_ax, accuracy_ax):  # 40k, not 40000 (six-digit step counts run into each other)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
     fig.tight_layout()
     # below the panels: variant names with their flags are long, and inside a panel they squeeze it
     handles, labels = success_ax.get_legend_handles_labels()
