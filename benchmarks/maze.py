@@ -59,8 +59,24 @@ def watch(processes: dict[str, subprocess.Popen], peaks: dict[str, float], start
 
 
 def read_curve(run_dir: Path) -> list[dict[str, float]]:
+    """A run's metrics.csv rows; ``eval_*`` only on the rows that follow an evaluation (NaN elsewhere).
+
+    The trainer logs every ``log_every`` episodes and repeats its latest evaluation (every
+    ``eval_every``) on each row, so without this one 10-episode evaluation would count as several
+    points of a curve. A row follows an evaluation when an ``eval_every`` boundary lies since the
+    row before it; the last row (the final evaluation) always does."""
     with (run_dir / "metrics.csv").open() as handle:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+        rows = [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+    config = run_dir / "config.json"
+    every = json.loads(config.read_text()).get("eval_every", 0) if config.exists() else 0
+    if every > 0:
+        before = 0
+        for i, row in enumerate(rows):
+            evaluated = row["episodes"] // every > before // every or i == len(rows) - 1
+            before = row["episodes"]
+            if not evaluated:
+                row.update({k: float("nan") for k in row if k.startswith("eval_")})
+    return rows
 
 
 def score_run(run_dir: Path, episodes: int, seed: int, wall_s: float, peak_gb: float | None,
