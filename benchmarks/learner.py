@@ -36,7 +36,7 @@ import psutil
 from _common import write_csv
 from maze import read_curve, score_run
 
-from trainer.config import LABEL_LEARNERS, NO_SAC_PRIMITIVE, TrainConfig
+from trainer.config import LABEL_LEARNERS, NO_SAC_PRIMITIVE
 
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS: dict[str, list[str]] = {
@@ -222,14 +222,10 @@ def collect(folders: list[Path], env: str) -> list[dict]:
 
 
 def learns_from_labels(result: dict) -> bool:
-    """Whether a cell's algo trains a policy on the labels (``LABEL_LEARNERS``; from its config.json, or
-    from the variant's flags when the folder is gone): the others' label counts are the teacher's answers
-    to pairs nothing learns from, so no label-efficiency figure is drawn or tabled for them."""
-    config = result["run_dir"] / "config.json"
-    if config.exists():
-        return json.loads(config.read_text()).get("algo") in LABEL_LEARNERS
-    flags = variant_flags(result["variant"])
-    return (flags[flags.index("--algo") + 1] if "--algo" in flags else TrainConfig.algo) in LABEL_LEARNERS
+    """Whether a cell's algo (its config.json, beside the metrics.csv every cell has) trains a policy on
+    the labels (``LABEL_LEARNERS``): the others' label counts are the teacher's answers to pairs nothing
+    learns from, so no label-efficiency figure is drawn or tabled for them."""
+    return json.loads((result["run_dir"] / "config.json").read_text()).get("algo") in LABEL_LEARNERS
 
 
 def table_row(result: dict) -> dict:
