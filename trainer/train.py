@@ -324,6 +324,11 @@ class Trainer:
         self.status_dir: Path | None = None  # where poll_labels reports what it read (train() sets it)
         self._polled_at = -float("inf")
         self._demand_seen: dt.datetime | None = None  # the store's last demand (``pairs_wanted``) acted on
+        # same-start and branch pairing, people labelling: a pair is wanted now, so this episode's SAC
+        # batches stop early (``rush``) and the next rollout, whose segments make the pair, comes at
+        # once; the batches cut short are owed and paid in later episodes (``lower_update``)
+        self.rush = False
+        self.owed_batches = 0
         self.sent_pairs = False  # this process has sent no pairs yet
         # random pairing: segments of the last feedback_every episodes; a segment may appear in
         # several pairs, a pair of segments only once (sent_keys)
@@ -649,7 +654,7 @@ class Trainer:
         self.store.add_segments(fresh)
         self.segment_cache.update({s.id: s for s in fresh})
         pair_ids = self.store.add_pairs([(a.id, b.id) for a, b in pairs])
-        self.sent_pairs = True
+        self.sent_pairs, self.rush = True, False
         if self.teacher is None:
             if self.config.max_pairs_waiting:
                 self.store.retire_waiting(keep=self.config.max_pairs_waiting)
@@ -718,20 +723,24 @@ class Trainer:
         self._polled_at = now
         if self.ingest_labels() and self.status_dir is not None:
             self.write_status(self.status_dir)
-        if self.pairs_wanted():
-            self.feedback_round(on_demand=True)
+        if not self.rush and self.pairs_wanted():
+            if self.config.pairing == "random":
+                self.feedback_round(on_demand=True)
+            elif self.config.pairing == "same-start" or self.learns_from_labels:  # (only those branch)
+                self.rush = True  # the pair needs a rollout, which comes once this episode's updates stop
 
     def pairs_wanted(self) -> bool:
-        """Pairs on demand (random pairing, labels from people): True when an annotator got no
-        pair since the last time this said so (``Store.want_pairs``, a 204 of ``GET
-        /api/pairs/next``), or fewer than ``pairs_per_feedback`` pairs wait for a first answer."""
-        if self.teacher is not None or self.config.pairing != "random" or self.pairless:
+        """Pairs on demand (labels from people): True when an annotator got no pair since the last
+        time this said so (``Store.want_pairs``, a 204 of ``GET /api/pairs/next``), or fewer pairs wait
+        for a first answer than one round makes (random pairing: ``pairs_per_feedback``; same-start
+        and branch pairing: one, so the next pair is on its way while the last one is labelled)."""
+        if self.teacher is not None or self.pairless:
             return False
         wanted = self.store.pairs_wanted_at()
         if wanted is not None and wanted != self._demand_seen:
             self._demand_seen = wanted
             return True
-        return self.store.pairs_waiting() < self.config.pairs_per_feedback
+        return self.store.pairs_waiting() < (self.config.pairs_per_feedback if self.config.pairing == "random" else 1)
 
     def _segment(self, segment_id: int) -> Segment:
         if segment_id not in self.segment_cache:
@@ -740,12 +749,20 @@ class Trainer:
 
     # -- learning ---------------------------------------------------------------------------------
     def lower_update(self) -> dict[str, float]:
-        """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18)."""
+        """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18):
+        ``n_batches`` batches, and while nobody waits for a pair up to as many again of those owed
+        (``rush``: a person waits, the rest of this episode's batches are owed instead)."""
         losses: dict[str, float] = {}
         if not self.trains_lower:  # dpo-flat's π learns from labels alone; raps runs hand-written primitives
             return losses
-        for _ in range(self.config.n_batches):
+        repaid = 0 if self.rush else min(self.owed_batches, self.config.n_batches)
+        self.owed_batches -= repaid
+        batches = self.config.n_batches + repaid
+        for done in range(batches):
             self.poll_labels()
+            if self.rush:
+                self.owed_batches += batches - done
+                break
             batch = self.lower_buffer.sample(self.config.lower.batch_size, self.rng)
             if self.discriminator is not None:  # dac: the discriminator's reward, not the environment's
                 batch, stats = self.discriminator_step(batch)
@@ -1061,7 +1078,7 @@ class Trainer:
         state = {
             "config": self.config.to_dict(),
             "counters": {name: getattr(self, name) for name in
-                         ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given")},
+                         ("env_steps", "episodes", "sac_updates", "dpo_updates", "labels_given", "owed_batches")},
             "lower": self.lower.state_dict(),
             "higher_normalizer": self.higher_normalizer.state_dict(),
             "rng": self.rng.bit_generator.state,
