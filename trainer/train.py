@@ -726,7 +726,7 @@ class Trainer:
         if not self.rush and self.pairs_wanted():
             if self.config.pairing == "random":
                 self.feedback_round(on_demand=True)
-            elif self.config.pairing == "same-start" or self.learns_from_labels:  # (only those branch)
+            elif self.config.pairing == "same-start" or self.learns_from_labels:  # branch pairs: label learners only
                 self.rush = True  # the pair needs a rollout, which comes once this episode's updates stop
 
     def pairs_wanted(self) -> bool:
