@@ -101,10 +101,11 @@ def test_pairs_on_demand_when_an_annotator_waits_or_few_pairs_wait(tmp_path, mon
 
 
 def test_same_start_pairs_come_sooner_when_a_person_waits(tmp_path, monkeypatch):
-    """Same-start pairing, people labelling: while no pair waits for an answer (or an annotator got
-    a 204), the episode's SAC batches stop at the next poll so the twin that makes the pair is rolled
-    out at once; the batches cut short are owed and paid (at most n_batches more an episode) once a
-    pair waits, so the primitive's update count catches up."""
+    """Same-start pairing, people labelling: when an annotator got a 204, or no pair waits for an
+    answer once anyone has asked, the episode's SAC batches stop at the next poll so the twin that
+    makes the pair is rolled out at once; the batches cut short are owed and paid (at most n_batches
+    more an episode) once a pair waits, so the primitive's update count catches up. A run nobody
+    has asked of trains as ever."""
     import dataclasses
 
     import trainer.train as train_module
@@ -113,23 +114,25 @@ def test_same_start_pairs_come_sooner_when_a_person_waits(tmp_path, monkeypatch)
     trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", pairing="same-start",
                                           n_batches=4, max_pairs_waiting=0), Store.for_run(tmp_path))
     n = trainer.config.n_batches
-    trainer.train_episode()  # the twin's first rollout: nothing waits, so no batches; all 4 owed
-    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.counts()["pairs"]) == (0, n, 0)
-    trainer.train_episode()  # the second: 3 pairs (segments of 5 of 15 steps) wait, its 4 and the 4 owed
+    trainer.train_episode()  # the twin's first rollout: no pair waits, but nobody has asked
+    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.counts()["pairs"]) == (n, 0, 0)
+    trainer.train_episode()  # the second: 3 pairs (segments of 5 of 15 steps) wait
     assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (2 * n, 0, 3)
-    trainer.train_episode()  # pairs wait, nobody asked: an ordinary episode
-    assert (trainer.sac_updates, trainer.owed_batches) == (3 * n, 0)
-    trainer.train_episode()  # the twin's second rollout: 6 pairs wait
-    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (4 * n, 0, 6)
     web = Store.for_run(tmp_path)  # the web app's process
-    assert web.want_pairs()  # an annotator got a 204 (the 6 pairs leased to others, say)
+    assert web.want_pairs()  # an annotator got a 204 (the 3 pairs leased to others, say)
     trainer.train_episode()  # a twin's first rollout, no pair yet: the 204 stops its batches
-    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (4 * n, n, 6)
+    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (2 * n, n, 3)
     trainer.train_episode()  # its second rollout answers the 204 with 3 pairs; its 4 and the 4 owed
-    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (6 * n, 0, 9)
-    for _ in range(9):  # every pair answered: nothing waits, so the next twin comes at once
+    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (4 * n, 0, 6)
+    trainer.train_episode()  # pairs wait, no new 204: an ordinary episode
+    assert (trainer.sac_updates, trainer.owed_batches) == (5 * n, 0)
+    for _ in range(6):  # every pair answered: nothing waits, so the next twin comes at once
         web.add_label(web.next_pair("alice").pair_id, "alice", "left")
-    trainer.train_episode()
+    trainer.train_episode()  # the twin's second rollout: 3 pairs, then nothing new to cut
+    assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (6 * n, 0, 3)
+    for _ in range(3):
+        web.add_label(web.next_pair("alice").pair_id, "alice", "left")
+    trainer.train_episode()  # a first rollout with nothing waiting: its batches are owed
     assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (6 * n, n, 0)
     trainer.train_episode()
     assert (trainer.sac_updates, trainer.owed_batches, trainer.store.pairs_waiting()) == (8 * n, 0, 3)

@@ -733,14 +733,16 @@ class Trainer:
         """Pairs on demand (labels from people): True when an annotator got no pair since the last
         time this said so (``Store.want_pairs``, a 204 of ``GET /api/pairs/next``), or fewer pairs wait
         for a first answer than one round makes (random pairing: ``pairs_per_feedback``; same-start
-        and branch pairing: one, so the next pair is on its way while the last one is labelled)."""
+        and branch pairing: none waits, once anyone has asked, so a run nobody labels trains as ever)."""
         if self.teacher is not None or self.pairless:
             return False
         wanted = self.store.pairs_wanted_at()
         if wanted is not None and wanted != self._demand_seen:
             self._demand_seen = wanted
             return True
-        return self.store.pairs_waiting() < (self.config.pairs_per_feedback if self.config.pairing == "random" else 1)
+        if self.config.pairing == "random":
+            return self.store.pairs_waiting() < self.config.pairs_per_feedback
+        return wanted is not None and self.store.pairs_waiting() == 0
 
     def _segment(self, segment_id: int) -> Segment:
         if segment_id not in self.segment_cache:
