@@ -726,7 +726,7 @@ class Trainer:
         if not self.rush and self.pairs_wanted():
             if self.config.pairing == "random":
                 self.feedback_round(on_demand=True)
-            elif self.config.pairing == "same-start" or self.learns_from_labels:  # branch pairs: label learners only
+            else:
                 self.rush = True  # the pair needs a rollout, which comes once this episode's updates stop
 
     def pairs_wanted(self) -> bool:
@@ -734,7 +734,8 @@ class Trainer:
         time this said so (``Store.want_pairs``, a 204 of ``GET /api/pairs/next``), or fewer pairs wait
         for a first answer than one round makes (random pairing: ``pairs_per_feedback``; same-start
         and branch pairing: none waits, once anyone has asked, so a run nobody labels trains as ever)."""
-        if self.teacher is not None or self.pairless:
+        no_branches = self.config.pairing == "branch" and not self.learns_from_labels  # no pairs to make
+        if self.teacher is not None or self.pairless or no_branches:
             return False
         wanted = self.store.pairs_wanted_at()
         if wanted is not None and wanted != self._demand_seen:
