@@ -9,7 +9,7 @@ import torch
 from db import SharedStart, Store, shared_start
 from trainer.config import TrainConfig
 from trainer.sac import SACConfig
-from trainer.train import Trainer
+from trainer.train import Trainer, train
 
 
 def tiny(algo: str, run_dir, **changes) -> TrainConfig:
@@ -711,3 +711,57 @@ def test_dipper_random_regularises_with_a_fixed_random_value(tmp_path):
         assert not torch.equal(trainer.lower.value(obs, subgoals), lower)
     again.store.close()
     trainer.store.close()
+
+
+def test_evaluation_and_checkpoint_wait_while_a_person_waits_for_a_pair(tmp_path, monkeypatch):
+    """An evaluation or checkpoint that falls due while an annotator waits for a pair (``rush``)
+    runs after the episode that makes the pair, not before it; and never more than its period
+    late, however often people wait."""
+    import dataclasses
+
+    import trainer.train as train_module
+    from trainer.tasks import TASKS
+
+    monkeypatch.setattr(train_module, "LABEL_POLL_SECONDS", 0.0)
+    done: dict[str, list[tuple[int, bool]]] = {"evaluate": [], "save": []}
+    for name in done:  # a spy: the real evaluation and checkpoint run, and say at which episode
+        real = getattr(Trainer, name)
+
+        def spy(self, *args, _real=real, _name=name, **kwargs):
+            done[_name].append((self.episodes, self.rush))
+            return _real(self, *args, **kwargs)
+
+        monkeypatch.setattr(Trainer, name, spy)
+
+    def run(folder, on_episode, episodes: int, every: int) -> list[list[tuple[int, bool]]]:
+        for calls in done.values():
+            calls.clear()
+        config = dataclasses.replace(tiny("dipper", folder), teacher="none", pairing="same-start", n_batches=2,
+                                     max_pairs_waiting=0, eval_every=every, checkpoint_every=every,
+                                     eval_episodes=1, steps=TASKS['maze'].horizon * episodes)
+        trainer = train(config, progress=False, on_episode=on_episode)
+        assert trainer.episodes == episodes
+        return [list(calls) for calls in done.values()]
+
+    web: list[Store] = []
+    rushed: list[int] = []
+
+    def ask_after_four(trainer, episode):
+        if trainer.episodes == 4:  # an annotator gets a 204: the twin rolled out next makes no pair yet
+            web.append(Store.for_run(tmp_path / "asked"))
+            assert web[0].want_pairs()
+        if trainer.rush:
+            rushed.append(trainer.episodes)
+
+    # due at 5, while the annotator waits for the twin of episode 5: done after episode 6, which makes
+    # the pair (and the last ones at the end, episode 8); none while someone waits
+    assert run(tmp_path / "asked", ask_after_four, 8, 5) == [[(6, False), (8, False)]] * 2
+    assert rushed == [5]
+    web[0].close()
+
+    def always_waiting(trainer, episode):  # someone waits at the end of every episode from the fourth on
+        if trainer.episodes >= 4:
+            trainer.rush = True
+
+    # due at 4, 6, 8 while someone waits: each is put off at most 2 episodes (then the last ones)
+    assert run(tmp_path / "always", always_waiting, 10, 2) == [[(2, False), (6, True), (10, True), (10, True)]] * 2

@@ -224,13 +224,15 @@ class TrainConfig:
     teacher_model: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
     """the scripted teacher's B-Pref model"""
     eval_every: int = 50
-    """episodes between evaluations on held-out maze seeds (0: never during training)"""
+    """episodes between evaluations on held-out maze seeds (0: never during training); one that falls due
+    while an annotator waits for a pair waits for the episode that makes it, at most as many episodes again"""
     eval_episodes: int = 10
     """episodes per evaluation"""
     log_every: int = 10
     """episodes between rows of metrics.csv"""
     checkpoint_every: int = 50
-    """episodes between checkpoints (one is always written at the end)"""
+    """episodes between checkpoints (one is always written at the end); put off like evaluations while an
+    annotator waits for a pair"""
     torch_threads: int = 0
     """torch intra-op threads (0: torch's default)"""
 

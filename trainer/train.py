@@ -1240,6 +1240,19 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
             trainer.tb.add_scalar(f"train/{name}", value, trainer.env_steps)
         return row
 
+    fell_due: dict[str, int] = {}  # the episode at which an evaluation or a checkpoint fell due, not yet done
+
+    def periodic(job: str, every: int) -> bool:
+        """Whether the evaluation or checkpoint due every ``every`` episodes runs now. While an
+        annotator waits for a pair (``Trainer.rush``) it waits for the episode that makes the pair,
+        but never longer than ``every`` episodes, so a labeller who is always waiting cannot starve it."""
+        if every and trainer.episodes % every == 0:
+            fell_due.setdefault(job, trainer.episodes)
+        if job not in fell_due or (trainer.rush and trainer.episodes - fell_due[job] < every):
+            return False
+        del fell_due[job]
+        return True
+
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
                TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, disable=not progress, transient=False) as bar:
@@ -1249,7 +1262,7 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
             if on_episode is not None:
                 on_episode(trainer, episode)
             trainer.write_status(run_dir)
-            if config.eval_every and trainer.episodes % config.eval_every == 0:
+            if periodic("eval", config.eval_every):
                 trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)
             last = trainer.env_steps >= config.steps or time.perf_counter() >= deadline  # its row comes after the final eval
             if trainer.episodes % config.log_every == 0 and not last:
@@ -1260,7 +1273,7 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
                 bar.update(task_id, completed=trainer.env_steps, status=status)
             else:
                 bar.update(task_id, completed=trainer.env_steps)
-            if trainer.episodes % config.checkpoint_every == 0:
+            if periodic("checkpoint", config.checkpoint_every):
                 trainer.save(run_dir)
     trainer.save(run_dir)
     if trainer.env_steps > steps_at_start:  # this call trained: a final evaluation, the last row
