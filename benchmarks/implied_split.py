@@ -3,13 +3,14 @@
 For the training pairs and the held-out pairs (``Trainer.ingest_labels``' split) of each run folder,
 the share of strict labels whose side each part of the logit picks:
 
-- ``alpha``: α Σ Δlog π_U (what π_U itself prefers, as ``Trainer.held_out_accuracy`` reports);
+- ``alpha``: α Σ Δlog π_U (what π_U itself prefers; metrics.csv's ``held_out_accuracy_policy``);
 - ``alpha_vs_ref``: α Σ (Δlog π_U − Δlog π_ref), the part DPO fits (the reference is the behaviour
   log-probability stored with each subgoal);
 - ``lam``: the signed λ Σ ΔV_L^k part (−λ for dipper-feasible);
-- ``both``: alpha + lam.
+- ``both``: alpha + lam (``held_out_accuracy``).
 
-High ``alpha_vs_ref`` on training pairs with ``alpha`` near 0.5 on held-out ones is over-fitting.
+These are ``Trainer.implied_agreement``'s figures. High ``alpha_vs_ref`` on training pairs
+(metrics.csv's ``train_accuracy_fitted``) with ``alpha`` near 0.5 on held-out ones is over-fitting.
 
     python benchmarks/implied_split.py benchmarks/results/e2/maze__dipper_pairing_branch__0 ...
 """
@@ -29,21 +30,10 @@ from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoin
 
 
 def split(trainer: Trainer, data: PreferenceDataset) -> dict[str, float]:
-    preference = np.asarray(data.preference)
-    strict = np.flatnonzero(preference != 0.5)
-    if len(strict) == 0:
-        return {"pairs": 0}
-    with torch.no_grad():
-        f = trainer.dpo_forward(data.batch(strict))
-        alpha = (trainer.config.alpha * (f["logp"][:, 0] - f["logp"][:, 1])).sum(1).numpy()
-        lam = (trainer.signed_lam() * (f["values"][:, 0] - f["values"][:, 1])).sum(1).numpy()
-        reference = f["reference"]
-        ratio = alpha if reference is None else alpha - (trainer.config.alpha * (reference[:, 0] - reference[:, 1])).sum(1).numpy()
-    left = preference[strict] > 0.5
-    agree = lambda z: float(np.mean((z > 0) == left))  # noqa: E731
-    return {"pairs": int(len(strict)), "alpha": agree(alpha), "alpha_vs_ref": agree(ratio), "lam": agree(lam),
-            "both": agree(alpha + lam), "mean_abs_alpha": float(np.abs(alpha).mean()),
-            "mean_abs_lam": float(np.abs(lam).mean())}
+    agreement = trainer.implied_agreement(data)  # the same figures metrics.csv logs as the run goes
+    strict = int(np.sum(np.asarray(data.preference) != 0.5))
+    return {"pairs": strict, "alpha": agreement["policy"], "alpha_vs_ref": agreement["fitted"],
+            "lam": agreement["value"], "both": agreement["both"]}
 
 
 def main() -> None:

@@ -1,6 +1,8 @@
 """Each higher-level variant trains through Algorithm 1 on the real maze, with labels from the store."""
 
+import csv
 import math
+import time
 
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ import torch
 from db import SharedStart, Store, shared_start
 from trainer.config import TrainConfig
 from trainer.sac import SACConfig
-from trainer.train import Trainer, train
+from trainer.train import Trainer, open_metrics, train
 
 
 def tiny(algo: str, run_dir, **changes) -> TrainConfig:
@@ -230,6 +232,66 @@ def test_held_out_pairs_share_no_segment_with_training_pairs(tmp_path):
     assert again.held_out.segment_ids == trainer.held_out.segment_ids
     again.store.close()
     trainer.store.close()
+
+
+def test_implied_agreement_scores_each_part_of_the_logit_against_the_labels(tmp_path):
+    """Labels set to the side π_U's own log-probabilities pick score 1 on ``policy`` and 0 when
+    flipped; the V part follows the signed λ ΔV alone; ``both`` is the held-out accuracy; and
+    metrics.csv's columns carry the same figures."""
+    trainer = Trainer(tiny("dipper", tmp_path, holdout_share=0.4, feedback_every=2, pairs_per_feedback=8, lam=0.05),
+                      Store.for_run(tmp_path))
+    for _ in range(6):
+        trainer.train_episode()
+    data = trainer.held_out
+    assert len(data) >= 2
+    with torch.no_grad():
+        f = trainer.dpo_forward(data.batch(np.arange(len(data))))
+    policy = (f["logp"][:, 0] - f["logp"][:, 1]).sum(1).numpy()
+    value = (f["values"][:, 0] - f["values"][:, 1]).sum(1).numpy()
+    data.preference = [1.0 if z > 0 else 0.0 for z in policy]
+    agreement = trainer.implied_agreement(data)
+    assert agreement["policy"] == 1.0
+    assert agreement["value"] == pytest.approx(np.mean((value > 0) == (policy > 0)))  # λ > 0: z's V part is +λΔV
+    assert agreement["both"] == trainer.held_out_accuracy()
+    data.preference = [0.0 if z > 0 else 1.0 for z in policy]
+    assert trainer.implied_agreement(data)["policy"] == 0.0
+    data.preference = [0.5] * len(data)  # only "equal" answers: nothing to score
+    assert all(math.isnan(v) for v in trainer.implied_agreement(data).values())
+    row = trainer.metrics_row(time.perf_counter(), 0)
+    train_fit = trainer.implied_agreement(trainer.preferences)["fitted"]
+    assert row["train_accuracy_fitted"] == train_fit or (math.isnan(train_fit) and math.isnan(row["train_accuracy_fitted"]))
+    assert math.isnan(row["held_out_accuracy"]) and math.isnan(row["held_out_accuracy_policy"])
+    trainer.store.close()
+
+
+def test_a_resumed_run_keeps_metrics_rows_written_under_another_header(tmp_path):
+    """A metrics.csv from a version with fewer columns is rewritten under the union header (old
+    rows' new cells ``nan``), every old figure kept; a row with cells beyond its header is kept
+    whole in metrics.csv.bak."""
+    path = tmp_path / "metrics.csv"
+    path.write_text("env_steps,held_out_accuracy\n100,0.5\n200,0.75\n")
+    file, writer = open_metrics(path, ["env_steps", "held_out_accuracy_policy", "held_out_accuracy"])
+    writer.writerow({"env_steps": 300, "held_out_accuracy_policy": 0.6, "held_out_accuracy": 0.7})
+    file.close()
+    with path.open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == ["env_steps", "held_out_accuracy", "held_out_accuracy_policy"]
+    assert [r["env_steps"] for r in rows] == ["100", "200", "300"]
+    assert [r["held_out_accuracy"] for r in rows] == ["0.5", "0.75", "0.7"]
+    assert [r["held_out_accuracy_policy"] for r in rows] == ["nan", "nan", "0.6"]
+    assert not path.with_suffix(".csv.bak").exists()
+    # the same columns again: appended, nothing rewritten
+    file, writer = open_metrics(path, ["env_steps", "held_out_accuracy", "held_out_accuracy_policy"])
+    writer.writerow({"env_steps": 400, "held_out_accuracy": 0.8, "held_out_accuracy_policy": 0.9})
+    file.close()
+    assert path.read_text().count("env_steps") == 1 and path.read_text().endswith("400,0.8,0.9\n")
+    # an old row with a cell too many (appended by a version that did not check): the file as it was is kept
+    damaged = "env_steps\n100\n200,0.5\n"
+    path.write_text(damaged)
+    file, _ = open_metrics(path, ["env_steps", "held_out_accuracy"])
+    file.close()
+    assert path.with_suffix(".csv.bak").read_text() == damaged
+    assert path.read_text().splitlines() == ["env_steps,held_out_accuracy", "100,nan", "200,nan"]
 
 
 def policy_kl(trainer: Trainer, reference: torch.nn.Module, inputs: torch.Tensor) -> float:

@@ -15,9 +15,11 @@ import csv
 import datetime as dt
 import dataclasses
 import os
+import shutil
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import IO
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +67,8 @@ DPO_COLUMNS = ("dpo_loss", "feasibility_loss", "kl_loss", "dpo_grad_norm", "feas
                "log_std", "policy_value", "strict_share")
 """Per-DPO-step figures (``Trainer.dpo_step``): each term and its gradient norm, π_U's mean log σ,
 V_L^k(s, mean subgoal of π_U) and the share of strict labels; the last step's go into metrics.csv."""
+AGREEMENT_COLUMNS = ("held_out_accuracy", "held_out_accuracy_policy", "held_out_accuracy_value", "train_accuracy_fitted")
+"""``Trainer.agreement_columns``: which side of strict labels eq. 15's logit picks, in metrics.csv."""
 ORACLE_CELLS = 3
 """``--algo oracle``: its subgoal is the cell this many BFS steps ahead on a shortest path to the goal."""
 LABEL_POLL_SECONDS = 0.5
@@ -845,13 +849,30 @@ class Trainer:
             return preference_logit(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
                                     self.config.alpha, self.signed_lam())
 
-    def held_out_accuracy(self) -> float:
-        """Share of strict held-out labels whose side π_U's implied preference picks (NaN without any)."""
-        strict = np.flatnonzero(np.asarray(self.held_out.preference) != 0.5)
+    def implied_agreement(self, data: PreferenceDataset) -> dict[str, float]:
+        """Share of ``data``'s strict labels whose side each part of eq. 15's logit z picks (NaN
+        without any): ``policy`` α Σ Δlog π_U (what π_U itself has learned to prefer), ``fitted``
+        α Σ (Δlog π_U − Δlog π_ref) (the part DPO fits; = ``policy`` without a stored reference),
+        ``value`` the signed λ Σ ΔV_L^k, and ``both`` policy + value (``implied_logits``). High
+        ``fitted`` on training pairs with ``policy`` near 0.5 on held-out ones is memorisation."""
+        preference = np.asarray(data.preference)
+        strict = np.flatnonzero(preference != 0.5)
         if len(strict) == 0:
-            return float("nan")
-        logits = self.implied_logits(self.held_out.batch(strict)).numpy()
-        return float(np.mean((logits > 0) == (np.asarray(self.held_out.preference)[strict] > 0.5)))
+            return dict.fromkeys(("policy", "fitted", "value", "both"), float("nan"))
+        with torch.no_grad():
+            f = self.dpo_forward(data.batch(strict))
+            policy = (self.config.alpha * (f["logp"][:, 0] - f["logp"][:, 1])).sum(1).numpy()
+            value = (self.signed_lam() * (f["values"][:, 0] - f["values"][:, 1])).sum(1).numpy()
+            ref = f["reference"]
+            fitted = policy if ref is None else policy - (self.config.alpha * (ref[:, 0] - ref[:, 1])).sum(1).numpy()
+        left = preference[strict] > 0.5
+        return {name: float(np.mean((z > 0) == left))
+                for name, z in (("policy", policy), ("fitted", fitted), ("value", value), ("both", policy + value))}
+
+    def held_out_accuracy(self) -> float:
+        """Share of strict held-out labels whose side π_U's implied preference σ(Σ αΔlog π_U ± λΔV)
+        picks (NaN without any)."""
+        return self.implied_agreement(self.held_out)["both"]
 
     def dpo_step(self) -> dict[str, float]:
         """One gradient step of eq. 15 (+ the reparameterised feasibility term for ``dipper-reparam``,
@@ -1177,8 +1198,17 @@ class Trainer:
             **{name: self.last_dpo.get(name, float("nan")) for name in DPO_COLUMNS},
             "train_pairs": len(self.preferences),
             "held_out_pairs": len(self.held_out),
-            "held_out_accuracy": self.held_out_accuracy() if self.learns_from_labels else float("nan"),
+            **self.agreement_columns(),
         }
+
+    def agreement_columns(self) -> dict[str, float]:
+        """metrics.csv's view of ``implied_agreement``: the held-out accuracy, its π_U and V parts,
+        and how well DPO fits its own training pairs (NaN for learners that ignore labels)."""
+        if not self.learns_from_labels:
+            return dict.fromkeys(AGREEMENT_COLUMNS, float("nan"))
+        held_out, train = self.implied_agreement(self.held_out), self.implied_agreement(self.preferences)
+        return {"held_out_accuracy": held_out["both"], "held_out_accuracy_policy": held_out["policy"],
+                "held_out_accuracy_value": held_out["value"], "train_accuracy_fitted": train["fitted"]}
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -1186,6 +1216,35 @@ def load_checkpoint(path: Path) -> dict:
         return torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:  # torch raises many types for a damaged file
         raise unreadable_checkpoint(path, exc) from exc
+
+
+def open_metrics(path: Path, columns: list[str]) -> tuple[IO[str], csv.DictWriter]:
+    """Open metrics.csv to append rows with ``columns``. A resumed run's file written with other
+    columns (an older version of dipper) is first rewritten under the union of both headers, the
+    cells a row lacks written as ``nan``, so every row stays under its own header and every
+    recorded figure is kept (a row with more cells than its header is also kept whole, in
+    ``metrics.csv.bak``)."""
+    header: list[str] = []
+    if path.exists() and path.stat().st_size > 0:
+        with path.open(newline="") as old:
+            header = next(csv.reader(old), [])
+    if header and header != columns:
+        with path.open(newline="") as old:
+            rows = list(csv.DictReader(old))
+        if any(None in row for row in rows):  # cells beyond the header: keep the file as it was
+            shutil.copyfile(path, path.with_suffix(".csv.bak"))
+        header = header + [name for name in columns if name not in header]
+        tmp = path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as out:
+            rewrite = csv.DictWriter(out, fieldnames=header, restval="nan", extrasaction="ignore")
+            rewrite.writeheader()
+            rewrite.writerows(rows)
+        os.replace(tmp, path)
+    file = path.open("a", newline="")
+    writer = csv.DictWriter(file, fieldnames=header or columns, restval="nan")
+    if not header:
+        writer.writeheader()
+    return file, writer
 
 
 def train(config: TrainConfig, progress: bool = True,
@@ -1222,7 +1281,7 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
 
     trainer.tb = SummaryWriter(str(run_dir / "tb"))
     metrics_path = run_dir / METRICS
-    writer_file = metrics_path.open("a", newline="")
+    writer_file: IO[str] | None = None
     writer: csv.DictWriter | None = None
     started, steps_at_start = time.perf_counter(), trainer.env_steps
     deadline = started + config.minutes * 60 if config.minutes else float("inf")
@@ -1230,10 +1289,9 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
     def log_row() -> dict[str, float]:
         nonlocal writer
         row = trainer.metrics_row(started, steps_at_start)
+        nonlocal writer_file
         if writer is None:
-            writer = csv.DictWriter(writer_file, fieldnames=list(row))
-            if metrics_path.stat().st_size == 0:
-                writer.writeheader()
+            writer_file, writer = open_metrics(metrics_path, list(row))
         writer.writerow(row)
         writer_file.flush()
         for name, value in row.items():
@@ -1280,7 +1338,8 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
         trainer.last_eval = trainer.evaluate(config.eval_episodes, config.seed)
         log_row()
     trainer.tb.close()
-    writer_file.close()
+    if writer_file is not None:
+        writer_file.close()
     store.close()  # the last connection folds the WAL back into dipper.db
     return trainer
 
