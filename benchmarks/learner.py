@@ -329,7 +329,8 @@ def plot(results: list[dict], path: Path, env: str) -> None:
             rows = [row for row in r["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
             curves.append((np.array([row["env_steps"] for row in rows]), np.array([row["eval_success_rate"] for row in rows]),
                            np.array([row["env_steps"] for row in r["curve"]]),
-                           np.array([row.get("held_out_accuracy", np.nan) for row in r["curve"]])))
+                           np.array([row.get("held_out_accuracy", np.nan) for row in r["curve"]]),
+                           np.array([row.get("held_out_accuracy_policy", np.nan) for row in r["curve"]])))
         start, end = max(c[0][0] for c in curves), min(c[0][-1] for c in curves)  # where every seed has a point
         grid = np.linspace(start, end, 50)
         success = np.array([np.interp(grid, c[0], c[1]) for c in curves])
@@ -340,16 +341,18 @@ def plot(results: list[dict], path: Path, env: str) -> None:
             rows = [row for row in r["curve"] if row["eval_success_rate"] == row["eval_success_rate"]]
             labels_ax.plot([row["labels"] for row in rows], [row["eval_success_rate"] for row in rows],
                            color=line.get_color(), alpha=0.6)
-        for steps, _, acc_steps, accuracy in ([c for c in curves] if not no_labels else []):
+        for steps, _, acc_steps, accuracy, policy_part in ([c for c in curves] if not no_labels else []):
             ok = ~np.isnan(accuracy)
             accuracy_ax.plot(acc_steps[ok], accuracy[ok], color=line.get_color(), alpha=0.6)
+            ok = ~np.isnan(policy_part)  # runs from before the column have none
+            accuracy_ax.plot(acc_steps[ok], policy_part[ok], color=line.get_color(), alpha=0.6, ls=":")
     success_ax.set(xlabel="env steps", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),
                    title=f"{env}: mean over seeds, band = min–max")
     labels_ax.set(xlabel="labels used", ylabel="eval success (10 held-out seeds per point)", ylim=(0, 1),
                   title="success against labels, one line per seed")
     labels_ax.axhline(LABEL_TARGET, color="grey", lw=0.5)
     accuracy_ax.set(xlabel="env steps", ylabel="held-out pair accuracy of π_U's implied preference", ylim=(0, 1),
-                    title="one line per seed")
+                    title="one line per seed; dotted: Σ αΔlog π_U alone")
     accuracy_ax.axhline(0.5, color="grey", lw=0.5)
     for ax in (success_ax, accuracy_ax):  # 40k, not 40000 (six-digit step counts run into each other)
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
