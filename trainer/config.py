@@ -369,25 +369,25 @@ class TrainConfig:
 MAZE_PLAN = {"higher_arch": "plan", "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
 """The maze's π_U by default (label learners but dipper-reparam): a categorical over the free cells within
 3 maze steps of the gripper or the goal (``trainer.higher.MazePlanner``), its mode the goal at the start,
-8 DPO steps an episode while labels last. Measured (README, ninth round): 0.78 success over 3 seeds in
+8 DPO steps an episode while labels last. Measured (benchmarks/LEARNER.md, ninth round): 0.78 success over 3 seeds in
 45 minutes against HIER's 0.33."""
 MAZE_BRANCH = {"pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,
                "branches_per_episode": 1, "query_ratio": 3, "query_selection": "uncertain"}
 """The maze's pairs by default, with the plan π_U: once an episode, two cells within 3 maze steps drawn
 from the saved state beside π_U's mode, k steps each, so a label compares subgoals from one state; of
 the 3 pairs a branch step makes, the one whose implied preference under π_U is nearest 0.5 is sent
-(active selection), so the labels last the run. Measured (README, eleventh round): 0.81 over 3 seeds
+(active selection), so the labels last the run. Measured (benchmarks/LEARNER.md, eleventh round): 0.81 over 3 seeds
 in 45 minutes with about 650–830 labels, against 0.78 with every pair sent and 1,000 labels."""
 PNP_GRASPED = {"grasped_start": 0.5}
 """pick_and_place's training resets by default, for every algo: half start with the block held and
 lifted (the demonstration's grasped state) under the reset's goal, as HER's did; evaluation starts from
-Fetch's own reset. Measured (README, sixteenth round): DIPPER 0.757 over 3 seeds in 60 minutes against
+Fetch's own reset. Measured (benchmarks/LEARNER.md, sixteenth round): DIPPER 0.757 over 3 seeds in 60 minutes against
 0.570 without; its air goals 0.52 against 0.13 (means over the same seeds)."""
 KITCHEN_RECIPE = {"n_batches": 90, "grasped_start": 0.5}
 """The kitchen's training by default, for every algo: 90 SAC batches an episode (0.4 per env step,
 pick-and-place's 20 per 49 steps; 20 gives 0.09 on the kitchen's 225-step episodes) and half the
 training resets with the hand on the handle (the demonstration's grasped state); a label learner's π_U
-also starts narrow about the goal (``KITCHEN_NARROW``). Measured (README, seventeenth round): the three
+also starts narrow about the goal (``KITCHEN_NARROW``). Measured (benchmarks/LEARNER.md, seventeenth round): the three
 together open the door on every held-out seed after 14 minutes on 3 seeds of 3; 60 minutes of
 ``--n-batches 90`` alone, and 15 minutes of it with grasped starts, 0.00."""
 KITCHEN_NARROW = {"higher_init_log_std": -3.0}
