@@ -223,9 +223,11 @@ def collect(folders: list[Path], env: str) -> list[dict]:
 
 def learns_from_labels(result: dict) -> bool:
     """Whether a cell's algo (its config.json, beside the metrics.csv every cell has) trains a policy on
-    the labels (``LABEL_LEARNERS``): the others' label counts are the teacher's answers to pairs nothing
-    learns from, so no label-efficiency figure is drawn or tabled for them."""
-    return json.loads((result["run_dir"] / "config.json").read_text()).get("algo") in LABEL_LEARNERS
+    the labels (``LABEL_LEARNERS``, with DPO steps: ``goal-only``'s ``--higher-updates 0`` takes none):
+    the others' label counts are the teacher's answers to pairs nothing learns from, so no
+    label-efficiency figure is drawn or tabled for them."""
+    config = json.loads((result["run_dir"] / "config.json").read_text())
+    return config.get("algo") in LABEL_LEARNERS and config.get("higher_updates", 1) > 0
 
 
 def table_row(result: dict) -> dict:
