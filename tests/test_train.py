@@ -264,6 +264,64 @@ def test_implied_agreement_scores_each_part_of_the_logit_against_the_labels(tmp_
     trainer.store.close()
 
 
+def test_held_out_selection_acts_with_the_pi_u_whose_held_out_loss_is_lower(tmp_path):
+    """--dpo-select-every: the rollouts act with the untrained π_U until the trained one's eq. 15
+    loss on the held-out pairs is lower; with λ = 0 and every held-out pair drawn by the acting π_U
+    (the behaviour reference), the acting π_U's loss is about log 2, so held-out labels that agree
+    with the trained π_U's logit switch to it and labels that disagree do not."""
+    from trainer.losses import preference_logit
+
+    config = tiny("dipper-no-v", tmp_path, holdout_share=0.4, feedback_every=2, pairs_per_feedback=8,
+                  dpo_select_every=10**6)  # no comparison during training: the acting π_U stays the initial one
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    initial = [p.detach().clone() for p in trainer.acting_policy.parameters()]
+    for _ in range(6):
+        trainer.train_episode()
+    assert trainer.dpo_updates > 0 and len(trainer.held_out) >= 2
+    assert all(torch.equal(a, b) for a, b in zip(initial, trainer.acting_policy.parameters()))
+    assert not all(torch.equal(a, b) for a, b in zip(trainer.acting_policy.parameters(), trainer.policy.parameters()))
+    obs = trainer.env.reset(seed=5)[0]
+    acting_goal = trainer.propose_subgoal(obs, explore=False)[0]
+    with torch.no_grad():  # the trained π_U's mean differs: the rollout used the acting one's
+        inputs = trainer.higher_inputs(obs["observation"], obs["desired_goal"])
+        anchor = trainer.anchor(obs["desired_goal"], obs["achieved_goal"])
+        anchor = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
+        trained_goal = trainer.policy.sample(inputs, anchor, deterministic=True).numpy()
+        initial_goal = trainer.acting_policy.sample(inputs, anchor, deterministic=True).numpy()
+    np.testing.assert_allclose(acting_goal, initial_goal)
+    assert not np.allclose(acting_goal, trained_goal)
+
+    data = trainer.held_out
+    with torch.no_grad():
+        f = trainer.dpo_forward(data.batch(np.arange(len(data))))
+        z = preference_logit(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
+                             trainer.config.alpha, 0.0, f["reference"][:, 0], f["reference"][:, 1]).numpy()
+    # near log 2 whatever the labels (not exactly: the higher level's input normaliser moved since)
+    acting_loss = trainer.held_out_loss(trainer.acting_policy)
+    assert acting_loss == pytest.approx(math.log(2), abs=0.01)
+    data.preference = [0.0 if v > 0 else 1.0 for v in z]  # held-out labels against the trained π_U
+    trainer.select_policy()
+    assert trainer.selection["policy_switches"] == 0 and trainer.selection["trained_held_out_loss"] > math.log(2) + 0.01
+    assert all(torch.equal(a, b) for a, b in zip(initial, trainer.acting_policy.parameters()))
+    data.preference = [1.0 if v > 0 else 0.0 for v in z]  # and with it
+    trainer.select_policy()
+    assert trainer.selection["policy_switches"] == 1
+    assert trainer.selection["acting_held_out_loss"] == trainer.selection["trained_held_out_loss"] < math.log(2) - 0.01
+    assert all(torch.equal(a, b) for a, b in zip(trainer.acting_policy.parameters(), trainer.policy.parameters()))
+    # a checkpoint keeps the acting π_U and the figures
+    trainer.save(tmp_path)
+    from trainer.train import CHECKPOINT, load_checkpoint
+
+    again = Trainer(config, Store.for_run(tmp_path))
+    again.load_state_dict(load_checkpoint(tmp_path / CHECKPOINT))
+    assert all(torch.equal(a, b) for a, b in zip(again.acting_policy.parameters(), trainer.acting_policy.parameters()))
+    assert again.selection == trainer.selection
+    row = trainer.metrics_row(time.perf_counter(), 0)
+    assert row["policy_switches"] == 1 and row["acting_held_out_loss"] < math.log(2) - 0.01
+    again.store.close()
+    trainer.store.close()
+
+
 def test_a_resumed_run_keeps_metrics_rows_written_under_another_header(tmp_path):
     """A metrics.csv from a version with fewer columns is rewritten under the union header (old
     rows' new cells ``nan``), every old figure kept; a row with cells beyond its header is kept

@@ -210,6 +210,11 @@ class TrainConfig:
     widened π_U from log σ −1.5 to +0.35 within 20 labels and eval success fell to 0 (maze pilot)"""
     dpo_anchor_tau: float = 0.01
     """EMA rate of π_anchor's parameters per DPO step"""
+    dpo_select_every: int = 0
+    """held-out model selection: every this many DPO steps, the trained π_U's eq. 15 loss on the
+    held-out pairs is compared with that of the π_U the rollouts and evaluations act with (at first
+    the untrained, goal-anchored one), and the lower becomes the acting π_U, so labels that do not
+    carry to new pairs leave it where it started (0: off, act with the trained π_U)"""
     hac_test_share: float = 0.3
     """--algo hac: share of subgoals that are tested (chased without the primitive's exploration noise,
     a miss penalised by −k at the higher level); Levy et al. (2019) use 0.3"""
@@ -266,7 +271,7 @@ class TrainConfig:
         if not 0 < self.dpo_anchor_tau <= 1:
             raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
         for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads", "branch_near",
-                     "higher_plan_reach", "max_pairs_waiting"):
+                     "higher_plan_reach", "max_pairs_waiting", "dpo_select_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if self.query_selection == "uncertain" and self.algo not in LABEL_LEARNERS:

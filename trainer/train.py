@@ -306,6 +306,12 @@ class Trainer:
             # dpo-flat's KL is to the uniform policy instead (``SubgoalPolicy.kl_to_uniform``)
             anchored = config.dpo_kl > 0 and not self.acts
             self.anchor_policy = copy.deepcopy(self.policy).requires_grad_(False) if anchored else None
+            # --dpo-select-every: the π_U that acts (rollouts, evaluations), chosen on held-out pairs
+            selects = config.dpo_select_every > 0 and not self.acts
+            self.acting_policy = copy.deepcopy(self.policy).requires_grad_(False) if selects else self.policy
+        # --dpo-select-every's figures, in metrics.csv: each π_U's held-out loss at the last comparison
+        self.selection = {"acting_held_out_loss": float("nan"), "trained_held_out_loss": float("nan"),
+                          "policy_switches": 0}
         # dipper-random: eq. 9's π_ref ∝ exp(m V) on a fixed random V_rand instead of V_L^k (``reference_values``)
         self.random_value = RandomValue(
             obs_dim, self.subgoal_low, self.subgoal_high, config.lower.hidden, config.lower.layers,
@@ -444,8 +450,9 @@ class Trainer:
         anchor_t = None if anchor is None else torch.as_tensor(anchor, dtype=torch.float32)
         with torch.no_grad():
             inputs = self.higher_inputs(obs["observation"], goal)
-            subgoal = self.policy.sample(inputs, anchor_t, deterministic=not explore, widen=widen, near=near)
-            logp = float(self.policy.log_prob(inputs, subgoal, anchor_t))
+            policy = self.acting_policy
+            subgoal = policy.sample(inputs, anchor_t, deterministic=not explore, widen=widen, near=near)
+            logp = float(policy.log_prob(inputs, subgoal, anchor_t))
         subgoal = subgoal.numpy()
         return subgoal, np.zeros_like(subgoal), logp
 
@@ -819,8 +826,9 @@ class Trainer:
                 return self.random_value(flat_obs, subgoals)
             return self.lower.value(flat_obs, subgoals)
 
-    def dpo_forward(self, batch: tuple[np.ndarray, ...]) -> dict[str, torch.Tensor]:
-        """π_U's log-probabilities, V_L^k and the reference of a batch of labelled pairs (eq. 15's inputs)."""
+    def dpo_forward(self, batch: tuple[np.ndarray, ...], policy: torch.nn.Module | None = None) -> dict[str, torch.Tensor]:
+        """π_U's (or ``policy``'s) log-probabilities, V_L^k and the reference of a batch of labelled
+        pairs (eq. 15's inputs)."""
         obs, goal, achieved, subgoals, reference, preference = batch
         size, _, length, obs_dim = obs.shape
         goal = np.repeat(goal[:, :, None, :], length, axis=2)  # g* at every step: (B, 2, L, G)
@@ -833,7 +841,7 @@ class Trainer:
         values = self.reference_values(flat_obs, subgoals_t.reshape(-1, subgoals.shape[-1])).reshape(size, 2, length)
         return {
             "inputs": inputs, "anchor": anchor, "flat_obs": flat_obs,
-            "logp": self.policy.log_prob(inputs, subgoals_t, anchor),  # (B, 2, L)
+            "logp": (policy or self.policy).log_prob(inputs, subgoals_t, anchor),  # (B, 2, L)
             "values": values,
             "reference": torch.as_tensor(reference) if self.config.dpo_reference == "behaviour" else None,
             "preference": torch.as_tensor(preference),
@@ -868,6 +876,27 @@ class Trainer:
         left = preference[strict] > 0.5
         return {name: float(np.mean((z > 0) == left))
                 for name, z in (("policy", policy), ("fitted", fitted), ("value", value), ("both", policy + value))}
+
+    def held_out_loss(self, policy: torch.nn.Module) -> float:
+        """Eq. 15's loss (with DPO's reference, as trained) of ``policy`` on the held-out pairs."""
+        with torch.no_grad():
+            f = self.dpo_forward(self.held_out.batch(np.arange(len(self.held_out))), policy)
+            ref = f["reference"]
+            return float(dipper_loss(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
+                                     f["preference"], self.config.alpha, self.signed_lam(),
+                                     *((None, None) if ref is None else (ref[:, 0], ref[:, 1]))))
+
+    def select_policy(self) -> None:
+        """``--dpo-select-every``: the trained π_U becomes the acting one if its held-out loss is lower
+        (validation-based model selection: the held-out pairs are in no DPO batch)."""
+        if len(self.held_out) == 0:
+            return
+        trained, acting = self.held_out_loss(self.policy), self.held_out_loss(self.acting_policy)
+        if trained < acting:
+            self.acting_policy.load_state_dict(self.policy.state_dict())
+            self.selection["policy_switches"] += 1
+            acting = trained
+        self.selection.update(acting_held_out_loss=acting, trained_held_out_loss=trained)
 
     def held_out_accuracy(self) -> float:
         """Share of strict held-out labels whose side π_U's implied preference σ(Σ αΔlog π_U ± λΔV)
@@ -938,6 +967,8 @@ class Trainer:
             steps = min(steps, self.dpo_allowance())
         for _ in range(steps):
             self.last_dpo = self.dpo_step()
+            if self.acting_policy is not self.policy and self.dpo_updates % self.config.dpo_select_every == 0:
+                self.select_policy()
         return {"higher_loss": self.last_dpo["higher_loss"]} if steps else {}
 
     def higher_batch(self, size: int) -> Transition:
@@ -1114,6 +1145,9 @@ class Trainer:
             state["policy_optimizer"] = self.policy_optimizer.state_dict()
             if self.anchor_policy is not None:
                 state["anchor_policy"] = self.anchor_policy.state_dict()
+            if self.acting_policy is not self.policy:
+                state["acting_policy"] = self.acting_policy.state_dict()
+                state["selection"] = dict(self.selection)
             if self.random_value is not None:
                 state["random_value"] = self.random_value.state_dict()
         if self.discriminator is not None:
@@ -1134,6 +1168,9 @@ class Trainer:
             self.policy_optimizer.load_state_dict(state["policy_optimizer"])
             if self.anchor_policy is not None:
                 self.anchor_policy.load_state_dict(state["anchor_policy"])
+            if self.acting_policy is not self.policy:  # (a checkpoint without one: a run that never selected)
+                self.acting_policy.load_state_dict(state.get("acting_policy", state["policy"]))
+                self.selection.update(state.get("selection", {}))
             if self.random_value is not None:  # the same V_rand the run started with
                 self.random_value.load_state_dict(state["random_value"])
         if self.discriminator is not None:
@@ -1199,6 +1236,7 @@ class Trainer:
             "train_pairs": len(self.preferences),
             "held_out_pairs": len(self.held_out),
             **self.agreement_columns(),
+            **self.selection,
         }
 
     def agreement_columns(self) -> dict[str, float]:
