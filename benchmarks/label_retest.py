@@ -34,7 +34,9 @@ from db import Store
 from trainer.config import TrainConfig
 from trainer.train import CHECKPOINT, EVAL_SEED_BASE, Episode, Trainer, load_checkpoint
 
-REPLAY_NOISE_OFFSET = 7_919  # the replay's noise seed: the reset's seed plus this (never the twin's own)
+REPLAY_NOISE_OFFSET = 7_919
+"""The replay's noise seed is the twin's plus this (``--noise-offset``; 0 replays the twin's own noise,
+which must give back the first labels: the check that the replay is the rollout)."""
 
 
 def replay(trainer: Trainer, obs: dict, episode: Episode, noise_seed: int) -> Episode:
@@ -58,7 +60,7 @@ def step_rewards(trainer: Trainer, episode: Episode) -> list[np.ndarray]:
     return [s.step_rewards for s in trainer.cut_segments(episode)]
 
 
-def retest(trainer: Trainer, resets: int) -> dict[str, float]:
+def retest(trainer: Trainer, resets: int, noise_offset: int = REPLAY_NOISE_OFFSET) -> dict[str, float]:
     first_labels, again_labels, subgoal_effect, noise_effect = [], [], [], []
     for i in range(resets):
         trainer.twin_seed = EVAL_SEED_BASE + i
@@ -67,7 +69,7 @@ def retest(trainer: Trainer, resets: int) -> dict[str, float]:
         for _ in range(2):
             starts.append(trainer.reset_env())
             twins.append(trainer.twin_rollout(starts[-1]))
-        seed = trainer.twin_seed + REPLAY_NOISE_OFFSET
+        seed = trainer.twin_seed + noise_offset
         first = [step_rewards(trainer, twin) for twin in twins]
         again = []
         for twin in twins:
@@ -96,6 +98,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dirs", nargs="+", type=Path)
     parser.add_argument("--resets", type=int, default=100, help="held-out resets per run (two rollouts and two replays each)")
+    parser.add_argument("--noise-offset", type=int, default=REPLAY_NOISE_OFFSET,
+                        help="the replay's primitive-noise seed is the twin's plus this (0: the twin's own noise, a check)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     for folder in args.run_dirs:
@@ -107,7 +111,7 @@ def main() -> None:
         trainer = Trainer(config, Store.for_run(folder))
         trainer.load_state_dict(state)
         torch.manual_seed(0)
-        print(json.dumps({"run": folder.name, **retest(trainer, args.resets)}))
+        print(json.dumps({"run": folder.name, **retest(trainer, args.resets, args.noise_offset)}))
         trainer.store.close()
 
 
