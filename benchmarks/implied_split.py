@@ -24,9 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from db import Store
-from trainer.config import TrainConfig
-from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoint
+from trainer.train import PreferenceDataset, Trainer, load_run
 
 
 def split(trainer: Trainer, data: PreferenceDataset) -> dict[str, float]:
@@ -42,11 +40,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     for folder in args.run_dirs:
-        state = load_checkpoint(folder / CHECKPOINT)
-        config = TrainConfig.from_dict(state["config"])
-        config.run_dir = str(folder)
-        trainer = Trainer(config, Store.for_run(folder))
-        trainer.load_state_dict(state)
+        trainer = load_run(folder)
         trainer.preferences, trainer.held_out, trainer.last_label_id = PreferenceDataset(), PreferenceDataset(), 0
         trainer.ingest_labels()  # every stored label, split as the run split them
         for name, data in (("train", trainer.preferences), ("held_out", trainer.held_out)):

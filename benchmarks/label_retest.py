@@ -30,9 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from db import Store
-from trainer.config import TrainConfig
-from trainer.train import CHECKPOINT, EVAL_SEED_BASE, Episode, Trainer, load_checkpoint
+from trainer.train import EVAL_SEED_BASE, Episode, Trainer, load_run
 
 REPLAY_NOISE_OFFSET = 7_919
 """The replay's noise seed is the twin's plus this (``--noise-offset``; 0 replays the twin's own noise,
@@ -103,13 +101,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     for folder in args.run_dirs:
-        state = load_checkpoint(folder / CHECKPOINT)
-        config = TrainConfig.from_dict(state["config"])
-        config.run_dir = str(folder)
-        if config.pairing != "same-start":
-            parser.error(f"{folder}: --pairing {config.pairing}; this script replays same-start twins only")
-        trainer = Trainer(config, Store.for_run(folder))
-        trainer.load_state_dict(state)
+        trainer = load_run(folder)
+        if trainer.config.pairing != "same-start":
+            parser.error(f"{folder}: --pairing {trainer.config.pairing}; this script replays same-start twins only")
         torch.manual_seed(0)
         print(json.dumps({"run": folder.name, **retest(trainer, args.resets, args.noise_offset)}))
         trainer.store.close()

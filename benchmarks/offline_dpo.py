@@ -53,10 +53,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from _common import near_cell  # noqa: E402
-from db import Store, preference_probability  # noqa: E402
-from trainer.config import TrainConfig  # noqa: E402
+from db import preference_probability  # noqa: E402
 from trainer.teacher import ScriptedTeacher, TeacherConfig  # noqa: E402
-from trainer.train import CHECKPOINT, PreferenceDataset, Trainer, load_checkpoint  # noqa: E402
+from trainer.train import PreferenceDataset, Trainer, load_run  # noqa: E402
 
 DEFAULTS = {"n": 500, "spl": 4.0, "hidden": 256, "layers": 2, "wd": 0.0, "kl": 1.0, "lr": 1e-3, "lam": 0.0,
             "ref": "behaviour",
@@ -82,18 +81,9 @@ def parse_fit(spec: str) -> dict:
     return fit
 
 
-def load_trainer(folder: Path) -> Trainer:
-    state = load_checkpoint(folder / CHECKPOINT)
-    config = TrainConfig.from_dict(state["config"])
-    config.run_dir = str(folder)
-    trainer = Trainer(config, Store.for_run(folder))
-    trainer.load_state_dict(state)
-    return trainer
-
-
 def every_label(folder: Path) -> PreferenceDataset:
     """All of a run's labelled pairs (its training and held-out ones), in label order."""
-    trainer = load_trainer(folder)
+    trainer = load_run(folder)
     pool = PreferenceDataset()
     for data in (trainer.preferences, trainer.held_out):
         extend(pool, data, range(len(data)))
@@ -322,7 +312,7 @@ def main() -> None:
 
     out = args.out.open("a") if args.out else None
     for p, folder in enumerate(args.primitives):
-        trainer = load_trainer(folder)
+        trainer = load_run(folder)
         base_config = trainer.config
         for spec, fit in zip(args.fits, fits):
             started = time.perf_counter()

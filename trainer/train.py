@@ -288,6 +288,7 @@ class Trainer:
         self.higher_normalizer = Normalizer(obs_dim + goal_dim, eps=config.lower.norm_eps, clip=config.lower.norm_clip)
         # raps: the higher level's action is a primitive and its arguments (trainer.raps), run for k steps
         self.primitives = Primitives(config.env, self.subgoal_low, self.subgoal_high) if config.algo == "raps" else None
+        self.selected_policy: torch.nn.Module | None = None  # --dpo-select-every's acting π_U (``acting_policy``)
         if config.algo in SAC_HIGHER:
             higher_dim = goal_dim if self.primitives is None else self.primitives.action_dim
             self.higher_sac = GoalSAC(obs_dim, goal_dim, higher_dim, config.lower, seed=config.seed + 1)
@@ -308,7 +309,7 @@ class Trainer:
             self.anchor_policy = copy.deepcopy(self.policy).requires_grad_(False) if anchored else None
             # --dpo-select-every: the π_U that acts (rollouts, evaluations), chosen on held-out pairs
             selects = config.dpo_select_every > 0 and not self.acts
-            self.acting_policy = copy.deepcopy(self.policy).requires_grad_(False) if selects else self.policy
+            self.selected_policy = copy.deepcopy(self.policy).requires_grad_(False) if selects else None
         # --dpo-select-every's figures, in metrics.csv: each π_U's held-out loss at the last comparison
         self.selection = {"acting_held_out_loss": float("nan"), "trained_held_out_loss": float("nan"),
                           "policy_switches": 0}
@@ -877,6 +878,12 @@ class Trainer:
         return {name: float(np.mean((z > 0) == left))
                 for name, z in (("policy", policy), ("fitted", fitted), ("value", value), ("both", policy + value))}
 
+    @property
+    def acting_policy(self) -> torch.nn.Module:
+        """The π_U that proposes the rollouts' and evaluations' subgoals: the trained one, or with
+        ``--dpo-select-every`` the one the held-out pairs chose (``select_policy``)."""
+        return self.policy if self.selected_policy is None else self.selected_policy
+
     def held_out_loss(self, policy: torch.nn.Module) -> float:
         """Eq. 15's loss (with DPO's reference, as trained) of ``policy`` on the held-out pairs."""
         with torch.no_grad():
@@ -893,7 +900,7 @@ class Trainer:
             return
         trained, acting = self.held_out_loss(self.policy), self.held_out_loss(self.acting_policy)
         if trained < acting:
-            self.acting_policy.load_state_dict(self.policy.state_dict())
+            self.selected_policy.load_state_dict(self.policy.state_dict())
             self.selection["policy_switches"] += 1
             acting = trained
         self.selection.update(acting_held_out_loss=acting, trained_held_out_loss=trained)
@@ -967,7 +974,7 @@ class Trainer:
             steps = min(steps, self.dpo_allowance())
         for _ in range(steps):
             self.last_dpo = self.dpo_step()
-            if self.acting_policy is not self.policy and self.dpo_updates % self.config.dpo_select_every == 0:
+            if self.selected_policy is not None and self.dpo_updates % self.config.dpo_select_every == 0:
                 self.select_policy()
         return {"higher_loss": self.last_dpo["higher_loss"]} if steps else {}
 
@@ -1145,8 +1152,8 @@ class Trainer:
             state["policy_optimizer"] = self.policy_optimizer.state_dict()
             if self.anchor_policy is not None:
                 state["anchor_policy"] = self.anchor_policy.state_dict()
-            if self.acting_policy is not self.policy:
-                state["acting_policy"] = self.acting_policy.state_dict()
+            if self.selected_policy is not None:
+                state["selected_policy"] = self.selected_policy.state_dict()
                 state["selection"] = dict(self.selection)
             if self.random_value is not None:
                 state["random_value"] = self.random_value.state_dict()
@@ -1168,8 +1175,8 @@ class Trainer:
             self.policy_optimizer.load_state_dict(state["policy_optimizer"])
             if self.anchor_policy is not None:
                 self.anchor_policy.load_state_dict(state["anchor_policy"])
-            if self.acting_policy is not self.policy:  # (a checkpoint without one: a run that never selected)
-                self.acting_policy.load_state_dict(state.get("acting_policy", state["policy"]))
+            if self.selected_policy is not None:  # (a checkpoint without one: a run that never selected)
+                self.selected_policy.load_state_dict(state.get("selected_policy", state["policy"]))
                 self.selection.update(state.get("selection", {}))
             if self.random_value is not None:  # the same V_rand the run started with
                 self.random_value.load_state_dict(state["random_value"])
