@@ -1332,9 +1332,8 @@ def _train(config: TrainConfig, run_dir: Path, checkpoint: dict | None, progress
     deadline = started + config.minutes * 60 if config.minutes else float("inf")
 
     def log_row() -> dict[str, float]:
-        nonlocal writer
+        nonlocal writer, writer_file
         row = trainer.metrics_row(started, steps_at_start)
-        nonlocal writer_file
         if writer is None:
             writer_file, writer = open_metrics(metrics_path, list(row))
         writer.writerow(row)
