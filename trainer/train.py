@@ -888,10 +888,13 @@ class Trainer:
         """Eq. 15's loss (with DPO's reference, as trained) of ``policy`` on the held-out pairs."""
         with torch.no_grad():
             f = self.dpo_forward(self.held_out.batch(np.arange(len(self.held_out))), policy)
-            ref = f["reference"]
-            return float(dipper_loss(f["logp"][:, 0], f["logp"][:, 1], f["values"][:, 0], f["values"][:, 1],
-                                     f["preference"], self.config.alpha, self.signed_lam(),
-                                     *((None, None) if ref is None else (ref[:, 0], ref[:, 1]))))
+            return float(self.eq15_loss(f, f["preference"]))
+
+    def eq15_loss(self, f: dict[str, torch.Tensor], preference: torch.Tensor) -> torch.Tensor:
+        """Eq. 15's loss on ``dpo_forward``'s outputs ``f`` against ``preference``, with DPO's reference."""
+        logp, values, ref = f["logp"], f["values"], f["reference"]
+        return dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], preference, self.config.alpha,
+                           self.signed_lam(), *((None, None) if ref is None else (ref[:, 0], ref[:, 1])))
 
     def select_policy(self) -> None:
         """``--dpo-select-every``: the trained π_U becomes the acting one if its held-out loss is lower
@@ -914,12 +917,9 @@ class Trainer:
         """One gradient step of eq. 15 (+ the reparameterised feasibility term for ``dipper-reparam``,
         + α_KL · KL(π_U ‖ π_anchor) with ``--dpo-kl``), with the figures a researcher watches."""
         f = self.dpo_forward(self.preferences.sample(self.config.higher_batch_size, self.rng))
-        logp, values, ref = f["logp"], f["values"], f["reference"]
         eps = self.config.label_smoothing  # conservative DPO: 1 → 1 − ε, 0 → ε, 0.5 stays
         preference = eps + (1 - 2 * eps) * f["preference"]
-        terms = {"dpo": dipper_loss(logp[:, 0], logp[:, 1], values[:, 0], values[:, 1], preference,
-                                    self.config.alpha, self.signed_lam(),
-                                    *((None, None) if ref is None else (ref[:, 0], ref[:, 1])))}
+        terms = {"dpo": self.eq15_loss(f, preference)}
         _, log_std = self.policy.gaussian(f["inputs"], f["anchor"])
         if self.config.algo == "dipper-reparam":
             resampled = self.policy.sample(f["inputs"], f["anchor"]).reshape(-1, self.subgoal_low.shape[0])
