@@ -13,7 +13,8 @@ primitive-noise stream (the same for both sides of a pair) and labelled again:
   would have said): an episode branches at ``--branches-per-episode`` higher-level steps as
   training does (``Trainer.branch``: from the saved physics state, the episode's own subgoal and
   the ``--branch-candidates`` others, k steps each, one noise stream for all); every subgoal of a
-  branch step is chased again from that saved state under the other stream. Every pair a branch
+  branch step is chased again from that saved state under the other stream. (A ``--twin-noise
+  mean`` run's chases have no noise: its labels repeat by construction.) Every pair a branch
   step forms is scored, also those ``--query-ratio`` would drop.
 
 Per run, over the strict first labels:
@@ -147,12 +148,12 @@ def branch_episode(trainer: Trainer, obs: dict) -> list[BranchStep]:
     steps: dict[int, BranchStep] = {}
     branch = trainer.branch
 
-    def recording(env, obs, step, noise_seed, tried=()):
-        made = branch(env, obs, step, noise_seed, tried=tried)
+    def recording(env, obs, step, noise_seed, tried=(), own=None):
+        made = branch(env, obs, step, noise_seed, tried=tried, own=own)
         if step not in steps:
             steps[step] = BranchStep(obs={key: value.copy() for key, value in obs.items()}, saved=made.replay_states[0],
-                                     noise_seed=noise_seed, subgoals=[np.asarray(tried[0])], achieved=[])
-        steps[step].subgoals.append(made.subgoal)
+                                     noise_seed=noise_seed, subgoals=[], achieved=[])
+        steps[step].subgoals.append(made.subgoal)  # with --twin-noise mean the own subgoal comes first, as a branch
         steps[step].achieved.append(made.achieved)
         return made
 
@@ -164,8 +165,10 @@ def branch_episode(trainer: Trainer, obs: dict) -> list[BranchStep]:
     finally:
         del trainer.branch  # the class's method again
     k = trainer.k
-    for index, step in steps.items():  # the episode's own chase from the same state comes first
-        step.achieved.insert(0, episode.achieved[index * k : index * k + k + 1])
+    if trainer.config.twin_noise != "mean":
+        for index, step in steps.items():  # the episode's own chase from the same state comes first
+            step.subgoals.insert(0, episode.subgoals[index])
+            step.achieved.insert(0, episode.achieved[index * k : index * k + k + 1])
     return list(steps.values())
 
 

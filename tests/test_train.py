@@ -620,6 +620,47 @@ def test_a_branch_starts_from_the_restored_state(tmp_path, noise, monkeypatch):
     trainer.store.close()
 
 
+def test_twin_noise_mean_pairs_the_own_subgoal_and_a_draw_each_chased_with_the_primitive_mean(tmp_path):
+    """--twin-noise mean: at each branch step the episode's own subgoal is chased once more from the
+    saved state, as a branch, and every branch chase follows the primitive's mean (no exploration
+    noise can flip the label); the episode's own chase keeps its noise. Each pair is that own chase
+    and a draw, both from one state; their k steps each count as env steps, only the episode is replay."""
+    trainer = Trainer(tiny("dipper-feasible", tmp_path, pairing="branch", segment_length=0, twin_noise="mean"),
+                      Store.for_run(tmp_path))
+    chase, explored = trainer.chase, []
+
+    def recording(env, obs, subgoal, explore, raw=False, primitive=None):
+        explored.append((raw, explore))
+        return chase(env, obs, subgoal, explore, raw=raw, primitive=primitive)
+
+    trainer.chase = recording
+    trainer.train_episode()
+    assert set(explored) == {(True, False), (False, True)}  # branch chases: the mean; the episode: explores
+    assert explored.count((True, False)) == 2 * 3
+    assert trainer.store.counts() == {"segments": 6, "pairs": 3, "labels": 3}
+    assert trainer.env_steps == trainer.task.episode_steps + 6 * trainer.k
+    assert len(trainer.lower_buffer) == 1
+    del trainer.chase
+    episode = trainer.twin_rollout(trainer.reset_env())
+    own, drawn = episode.branches[::2], episode.branches[1::2]
+    assert len(own) == len(drawn) == 3
+    k = trainer.k
+    for mine, other in zip(own, drawn):
+        assert mine.step == other.step
+        np.testing.assert_array_equal(mine.subgoal, episode.subgoals[mine.step])
+        assert mine.behaviour_logp == pytest.approx(float(episode.behaviour_logp[mine.step]))
+        assert not np.allclose(other.subgoal, mine.subgoal)
+        np.testing.assert_allclose(mine.achieved[0], other.achieved[0], atol=1e-6)  # one state
+        episode_chase = episode.achieved[mine.step * k : mine.step * k + k + 1]
+        assert not np.allclose(mine.achieved, episode_chase, atol=1e-4)  # the episode's chase had noise
+    for pair_id in range(1, 4):
+        first, second = (trainer.store.segment(i) for i in trainer.store.pair(pair_id))
+        assert first.num_steps == second.num_steps == 1 and first.start_step == second.start_step
+    trainer.store.close()
+    with pytest.raises(Exception, match="add --pairing branch"):
+        TrainConfig(twin_noise="mean").validate()
+
+
 def test_branch_pairing_refuses_longer_segments():
     with pytest.raises(Exception, match="one-step segments"):
         TrainConfig(pairing="branch", segment_length=5).validate()

@@ -40,7 +40,7 @@ CHOICES = {  # the flags that take one of a few words
     "pairing": ("same-start", "random", "branch"),
     "branch_against": ("draw", "mode"),
     "query_selection": ("uniform", "uncertain"),
-    "twin_noise": ("common", "independent"),
+    "twin_noise": ("common", "independent", "mean"),
     "twin_explore": ("all", "one"),
     "dpo_reference": ("behaviour", "none"),
     "higher_arch": ("mlp", "conv", "plan"),
@@ -136,7 +136,10 @@ class TrainConfig:
     would do now, so a won pair moves the mode itself"""
     twin_noise: str = "common"
     """same-start and branch pairing: common (both rollouts of a twin get the same primitive exploration noise,
-    so they differ by π_U's subgoals) or independent"""
+    so they differ by π_U's subgoals) or independent; branch pairing also mean (every chase of a
+    branch step follows the primitive's mean action, as evaluation does, the episode's own subgoal
+    chased once more so from the saved state: k more env steps a branch step, and a label that no
+    exploration noise can flip)"""
     twin_explore: str = "all"
     """same-start pairing, DIPPER variants: all (every subgoal of both rollouts drawn from π_U) or
     one (π_U's mean subgoals except at one step where each rollout draws its own)"""
@@ -290,6 +293,9 @@ class TrainConfig:
         if self.branch_against != "draw" and self.pairing != "branch":
             raise ConfigError(f"--branch-against {self.branch_against} says what a branch is paired with; add "
                               "--pairing branch or drop it")
+        if self.twin_noise == "mean" and self.pairing != "branch":
+            raise ConfigError("--twin-noise mean chases a branch step's subgoals with the primitive's mean action; "
+                              "add --pairing branch or use --twin-noise common")
         if self.branch_near and (self.higher_arch != "plan" or self.pairing != "branch"):
             raise ConfigError(f"--branch-near {self.branch_near} restricts a branch's draw to the plan π_U's cells near "
                               "the gripper; add --higher-arch plan --pairing branch (maze) or drop it")

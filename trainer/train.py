@@ -492,22 +492,27 @@ class Trainer:
             inputs = self.higher_inputs(obs["observation"], obs["desired_goal"])
             return self.policy.sample(inputs, deterministic=not explore).numpy()
 
-    def branch(self, env, obs: dict, step: int, noise_seed: int | None, tried: list[np.ndarray] = ()) -> Branch:
+    def branch(self, env, obs: dict, step: int, noise_seed: int | None, tried: list[np.ndarray] = (),
+               own: tuple[np.ndarray, float] | None = None) -> Branch:
         """Branch pairing: draw another subgoal at ``obs`` (higher-level step ``step``; log σ raised by
         ``--branch-widen``; with ``--branch-near`` among the cells near the gripper), chase it for k steps from here and put the physics state back. Its
         stored log-probability is π_U's own, DPO's reference (the policy that collected the pair).
         With the plan π_U the draw avoids the cells of the subgoals ``tried`` at this step (the
         episode's own, the other ``--branch-candidates``; up to 20 redraws), so no pair compares a
-        cell with itself."""
+        cell with itself. ``own`` (subgoal, log-probability) chases that subgoal instead of a draw
+        (``--twin-noise mean``: the episode's own subgoal, chased as the branches are). With
+        ``--twin-noise mean`` the chase follows the primitive's mean action."""
         unwrapped = env.unwrapped
         saved = unwrapped.get_replay_state()
-        for _ in range(20):
+        for _ in range(0 if own else 20):
             subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
                                                     near=self.config.branch_near)
             if not self.same_cell(env, subgoal, tried):
                 break
+        if own:
+            subgoal, logp = own
         with self.noise(noise_seed):
-            _, _, trace = self.chase(env, obs, subgoal, explore=True, raw=True)
+            _, _, trace = self.chase(env, obs, subgoal, explore=self.config.twin_noise != "mean", raw=True)
         unwrapped.set_replay_state(obs["observation"][self.state_dim :], obs["desired_goal"], saved)
         return Branch(step=step, subgoal=subgoal, behaviour_logp=logp,
                       achieved=np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32),
@@ -533,7 +538,9 @@ class Trainer:
         those steps, the others being π_U's mean. At each of ``branch_steps`` (branch pairing) the
         episode's own subgoal is proposed, then ``--branch-candidates`` others are tried from the same
         state (``Trainer.branch``) before the episode chases its own; with ``--twin-noise common`` all
-        chases of that step get the same primitive noise."""
+        chases of that step get the same primitive noise; with ``--twin-noise mean`` the own subgoal is
+        first chased from there as a branch too (the pair's side), and every branch chase follows the
+        primitive's mean, while the episode's own chase keeps its exploration noise (it is replay)."""
         unwrapped = env.unwrapped
         goal = obs["desired_goal"].copy()
         context = obs["observation"][self.state_dim :].copy()
@@ -553,6 +560,8 @@ class Trainer:
                 common = self.config.twin_noise == "common"
                 noise_seed = int(self.rng.integers(2**31)) if common else None
                 tried = [subgoal]
+                if self.config.twin_noise == "mean":  # the pair's own side, chased as its branches are
+                    branches.append(self.branch(env, obs, step, None, own=(subgoal, logp)))
                 for _ in range(self.config.branch_candidates):
                     branches.append(self.branch(env, obs, step, noise_seed, tried=tried))
                     tried.append(branches[-1].subgoal)
@@ -1038,12 +1047,17 @@ class Trainer:
 
     def collect_pairs(self, segments: list[Segment], branches: list[Segment]) -> None:
         """Same-start pairing: the twin's second rollout is paired, segment by segment, with the first;
-        branch pairing: each branch with the episode's own step there, and two branches of one step
-        with each other (left and right drawn at random in both); random pairing: a feedback round every feedback_every episodes. Pairless algos (flat): none."""
+        branch pairing: each branch with the episode's own step there (with ``--twin-noise mean`` the own
+        subgoal's chase from the branch state), and two branches of one step with each other (left and
+        right drawn at random in both); random pairing: a feedback round every feedback_every episodes. Pairless algos (flat): none."""
         if self.pairless:
             return
         if self.config.pairing == "branch":
             own = {segment.start_step: segment for segment in segments}
+            if self.config.twin_noise == "mean":  # each step's first branch is its own subgoal chased again
+                per_step = 1 + self.config.branch_candidates
+                own = {segment.start_step: segment for segment in branches[::per_step]}
+                branches = [b for i, b in enumerate(branches) if i % per_step]
             pairs = [(own[b.start_step], b) for b in branches]  # each branch against the episode's own step
             for i, first in enumerate(branches):  # --branch-candidates: and every two tried at one step
                 pairs.extend((first, second) for second in branches[i + 1 :] if second.start_step == first.start_step)
