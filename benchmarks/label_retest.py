@@ -137,7 +137,7 @@ def chase_from(trainer: Trainer, step: BranchStep, subgoal: np.ndarray, noise_se
     unwrapped, obs = trainer.env.unwrapped, step.obs
     unwrapped.set_replay_state(obs["observation"][trainer.state_dim :], obs["desired_goal"], step.saved)
     with trainer.noise(noise_seed):
-        _, _, trace = trainer.chase(trainer.env, obs, subgoal, explore=True, raw=True)
+        _, _, trace = trainer.chase(trainer.env, obs, subgoal, explore=trainer.config.twin_noise != "mean", raw=True)
     unwrapped.set_replay_state(obs["observation"][trainer.state_dim :], obs["desired_goal"], step.saved)
     return np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32)
 
