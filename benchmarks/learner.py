@@ -272,6 +272,7 @@ def report(results: list[dict], args: argparse.Namespace) -> None:
 
 def summarise(results: list[dict], args: argparse.Namespace) -> str:
     rng = np.random.default_rng(0)
+    results = sorted(results, key=lambda r: r["seed"])  # every "per seed" list in seed order, whatever finished first
     if args.collect:  # merged cells: their own budgets (config.json), not this command's defaults
         minutes = sorted({json.loads((r["run_dir"] / "config.json").read_text()).get("minutes", float("nan"))
                           for r in results if (r["run_dir"] / "config.json").exists()})
