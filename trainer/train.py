@@ -504,13 +504,14 @@ class Trainer:
         ``--twin-noise mean`` the chase follows the primitive's mean action."""
         unwrapped = env.unwrapped
         saved = unwrapped.get_replay_state()
-        for _ in range(0 if own else 20):
-            subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
-                                                    near=self.config.branch_near)
-            if not self.same_cell(env, subgoal, tried):
-                break
-        if own:
+        if own is not None:
             subgoal, logp = own
+        else:
+            for _ in range(20):
+                subgoal, _, logp = self.propose_subgoal(obs, True, env=env, widen=self.config.branch_widen,
+                                                        near=self.config.branch_near)
+                if not self.same_cell(env, subgoal, tried):
+                    break
         with self.noise(noise_seed):
             _, _, trace = self.chase(env, obs, subgoal, explore=self.config.twin_noise != "mean", raw=True)
         unwrapped.set_replay_state(obs["observation"][self.state_dim :], obs["desired_goal"], saved)
