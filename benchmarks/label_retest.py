@@ -133,13 +133,11 @@ class BranchStep:
 
 
 def chase_from(trainer: Trainer, step: BranchStep, subgoal: np.ndarray, noise_seed: int | None) -> np.ndarray:
-    """``subgoal`` chased for k steps from ``step``'s saved state under ``noise_seed``: the achieved goals (k + 1, G)."""
-    unwrapped, obs = trainer.env.unwrapped, step.obs
-    unwrapped.set_replay_state(obs["observation"][trainer.state_dim :], obs["desired_goal"], step.saved)
-    with trainer.noise(noise_seed):
-        _, _, trace = trainer.chase(trainer.env, obs, subgoal, explore=trainer.config.twin_noise != "mean", raw=True)
-    unwrapped.set_replay_state(obs["observation"][trainer.state_dim :], obs["desired_goal"], step.saved)
-    return np.asarray([obs["achieved_goal"], *(t[1] for t in trace)], np.float32)
+    """``subgoal`` chased for k steps from ``step``'s saved state under ``noise_seed``, as
+    ``Trainer.branch`` chases (and puts the state back): the achieved goals (k + 1, G)."""
+    obs = step.obs
+    trainer.env.unwrapped.set_replay_state(obs["observation"][trainer.state_dim :], obs["desired_goal"], step.saved)
+    return trainer.branch(trainer.env, obs, 0, noise_seed, own=(subgoal, 0.0)).achieved
 
 
 def branch_episode(trainer: Trainer, obs: dict) -> list[BranchStep]:

@@ -1054,11 +1054,12 @@ class Trainer:
         if self.pairless:
             return
         if self.config.pairing == "branch":
-            own = {segment.start_step: segment for segment in segments}
             if self.config.twin_noise == "mean":  # each step's first branch is its own subgoal chased again
                 per_step = 1 + self.config.branch_candidates
                 own = {segment.start_step: segment for segment in branches[::per_step]}
                 branches = [b for i, b in enumerate(branches) if i % per_step]
+            else:
+                own = {segment.start_step: segment for segment in segments}
             pairs = [(own[b.start_step], b) for b in branches]  # each branch against the episode's own step
             for i, first in enumerate(branches):  # --branch-candidates: and every two tried at one step
                 pairs.extend((first, second) for second in branches[i + 1 :] if second.start_step == first.start_step)
