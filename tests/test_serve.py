@@ -15,6 +15,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from trainer.config import TrainConfig
+from trainer.status import read_status
+
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = [
     "--lower.hidden", "32", "--lower.layers", "1", "--lower.batch-size", "32", "--lower.buffer-episodes", "50",
@@ -73,6 +76,7 @@ def test_serve_label_train_kill_and_resume(tmp_path):
     run_dir, port = tmp_path / "run", free_port()
     server = start_serve(run_dir, port)
     try:
+        assert stats(port)["dpo_updates"] == 0  # no label yet, so no DPO step (higher_update needs preferences)
         labelled = subprocess.run(
             [sys.executable, "-m", "app.cli", "label", "--url", f"http://127.0.0.1:{port}", "--annotator", "bot",
              "--max-labels", "6", "--idle-timeout", "90"],
@@ -81,13 +85,18 @@ def test_serve_label_train_kill_and_resume(tmp_path):
         assert labelled.returncode == 0, labelled.stderr
         assert json.loads(labelled.stdout.strip().splitlines()[-1]) == {"annotator": "bot", "labels": 6}
         assert stats(port)["labels"] == 6
-        dpo_at_labels = stats(port)["dpo_updates"]
-        wait_for(lambda: stats(port)["dpo_updates"] > dpo_at_labels, 60, "the trainer to fold labels into DPO")
 
         export = httpx.get(f"http://127.0.0.1:{port}/api/labels/export", headers={"Authorization": f"Bearer {TOKEN}"})
         rows = [json.loads(line) for line in export.text.splitlines()]
         assert [r["annotator"] for r in rows] == ["bot"] * 6
         assert all(r["shown_at"] is not None and r["p_left"] in (0.0, 0.5, 1.0) for r in rows)
+        # The trainer read every label and took DPO steps on them, and no more than they pay for
+        # (--dpo-steps-per-label each). Not "more steps than when the labeller stopped": a fast
+        # trainer may already have spent the last label's steps by then.
+        newest = max(r["label_id"] for r in rows)
+        folded = wait_for(lambda: (s := read_status(run_dir))["last_label_id"] >= newest and s["dpo_updates"] > 0 and s,
+                          60, "the trainer to fold every label into DPO")
+        assert folded["dpo_updates"] <= TrainConfig().dpo_steps_per_label * 6
         wait_for(lambda: (run_dir / "checkpoint.pt").exists(), 60, "a checkpoint")
     finally:
         kill_all(server)
