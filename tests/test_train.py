@@ -147,6 +147,37 @@ def test_same_start_pairs_come_sooner_when_a_person_waits(tmp_path, monkeypatch)
     assert (hier.sac_updates, hier.owed_batches, hier.store.counts()["pairs"]) == (2 * n, 0, 0)
 
 
+def test_a_waiting_annotator_puts_off_at_most_max_owed_episodes_of_sac_batches(tmp_path):
+    """Someone labelling without a pause keeps ``rush`` set episode after episode; the batches put
+    off stop at ``max_owed_episodes`` × ``n_batches``, after which the primitive trains as ever,
+    and they are paid back (n_batches more an episode) once nobody waits."""
+    import dataclasses
+
+    trainer = Trainer(dataclasses.replace(tiny("dipper", tmp_path), teacher="none", pairing="same-start",
+                                          n_batches=4, max_owed_episodes=2), Store.for_run(tmp_path))
+    n = trainer.config.n_batches
+    trainer.train_episode()  # nobody asked: an ordinary episode fills the replay
+    assert (trainer.sac_updates, trainer.owed_batches) == (n, 0)
+    trainer.rush = True  # a person waits, and goes on waiting (answers every pair at once)
+    trainer.lower_update()
+    trainer.lower_update()
+    assert (trainer.sac_updates, trainer.owed_batches) == (n, 2 * n)  # two episodes' batches put off
+    trainer.lower_update()  # the cap: this episode's batches run although someone waits
+    assert (trainer.sac_updates, trainer.owed_batches) == (2 * n, 2 * n)
+    trainer.owed_batches = 2 * n - 1  # one short of the cap: one batch put off, the rest run
+    trainer.lower_update()
+    assert (trainer.sac_updates, trainer.owed_batches) == (3 * n - 1, 2 * n)
+    trainer.rush = False  # nobody waits: n owed paid beside the episode's own n
+    trainer.lower_update()
+    assert (trainer.sac_updates, trainer.owed_batches) == (5 * n - 1, n)
+    never = Trainer(dataclasses.replace(tiny("dipper", tmp_path / "never"), teacher="none", pairing="same-start",
+                                        n_batches=4, max_owed_episodes=0), Store.for_run(tmp_path / "never"))
+    never.train_episode()
+    never.rush = True
+    never.lower_update()  # 0: no batch is ever put off
+    assert (never.sac_updates, never.owed_batches) == (2 * n, 0)
+
+
 def test_labels_are_picked_up_mid_episode_and_reported(tmp_path, monkeypatch):
     """A label stored by the web app's process reaches the DPO dataset at the next poll, before the
     episode ends, and status.json says which label the trainer has read (at most every 0.5 s)."""

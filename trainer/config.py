@@ -151,6 +151,12 @@ class TrainConfig:
     """--teacher none (people label): after each round of new pairs, the pairs still waiting for a
     first answer beyond this many newest are retired (kept in the store, shown to nobody new), so
     annotators label what the current policy does (0: keep every pair waiting)"""
+    max_owed_episodes: int = 5
+    """--teacher none (people label): while an annotator waits for a same-start or branch pair, the
+    episode's SAC batches are put off so the rollout that makes the pair comes at once; at most this
+    many episodes' worth (× --n-batches) stay owed, and past that the batches run even while someone
+    waits, so labelling without a pause holds the primitive's learning back by no more than this
+    (0: never put a batch off)"""
     query_ratio: int = 1
     """label efficiency: candidate pairs formed for each pair sent to be labelled (1: every pair
     formed is sent; 3: one in three, so the labels last three times as long)"""
@@ -274,7 +280,7 @@ class TrainConfig:
         if not 0 < self.dpo_anchor_tau <= 1:
             raise ConfigError(f"--dpo-anchor-tau must be in (0, 1]; got {self.dpo_anchor_tau}")
         for name in ("steps", "segment_length", "label_budget", "eval_every", "torch_threads", "branch_near",
-                     "higher_plan_reach", "max_pairs_waiting", "dpo_select_every"):
+                     "higher_plan_reach", "max_pairs_waiting", "dpo_select_every", "max_owed_episodes"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 0; got {getattr(self, name)}")
         if self.query_selection == "uncertain" and self.algo not in LABEL_LEARNERS:

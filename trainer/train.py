@@ -776,18 +776,24 @@ class Trainer:
     def lower_update(self) -> dict[str, float]:
         """SAC on the primitive's hindsight-relabelled transitions (Algorithm 1, lines 7–9, 15–18):
         ``n_batches`` batches, and while nobody waits for a pair up to as many again of those owed
-        (``rush``: a person waits, the rest of this episode's batches are owed instead)."""
+        (``rush``: a person waits, the rest of this episode's batches are owed instead, as long as no
+        more than ``max_owed_episodes`` × ``n_batches`` are owed; past that they run as ever)."""
         losses: dict[str, float] = {}
         if not self.trains_lower:  # dpo-flat's π learns from labels alone; raps runs hand-written primitives
             return losses
         repaid = 0 if self.rush else min(self.owed_batches, self.config.n_batches)
         self.owed_batches -= repaid
         batches = self.config.n_batches + repaid
-        for done in range(batches):
+        done = 0
+        while done < batches:
             self.poll_labels()
             if self.rush:
-                self.owed_batches += batches - done
-                break
+                room = self.config.max_owed_episodes * self.config.n_batches - self.owed_batches
+                put_off = min(batches - done, max(0, room))
+                self.owed_batches += put_off
+                batches -= put_off
+                if done == batches:
+                    break
             batch = self.lower_buffer.sample(self.config.lower.batch_size, self.rng)
             if self.discriminator is not None:  # dac: the discriminator's reward, not the environment's
                 batch, stats = self.discriminator_step(batch)
@@ -796,6 +802,7 @@ class Trainer:
                 demo = None if self.demo_buffer is None else self.demo_buffer.sample(self.config.lower.demo_batch_size, self.rng)
                 losses = self.lower.update(batch, demo)
             self.sac_updates += 1
+            done += 1
         if self.discriminator is not None and self.tb is not None:  # D's figures, once an episode
             for name, value in losses.items():
                 if name.startswith("discriminator_"):
