@@ -10,7 +10,10 @@ nice level as a user's job), and times:
 - then one labeller answering as fast as it can for ``--seconds``: it asks for a pair (every 0.2 s
   while it gets 204), fetches both clips as the page does, and answers at once. ``wait`` is the
   time from one answer's 201 to the next pair labelable (its clips served): reported as p50, p99
-  and max, with how many answers it gave and how many 204s it got.
+  and max, with how many answers it gave and how many 204s it got;
+- what that cost the primitive: its SAC updates over episodes × ``--n-batches``
+  (``sac_batches_run_share``; batches put off while the labeller waits, at most
+  ``--max-owed-episodes`` episodes' worth, are what is missing).
 
 Targets (issue 10): first labelable pair ≤ 15 s after `dipper serve`; no wait over 10 s.
 
@@ -34,6 +37,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 from _common import write_csv
+
+from trainer.status import read_status
 
 ROOT = Path(__file__).resolve().parent.parent
 ASK_EVERY_SECONDS = 0.2  # how often the labeller asks again after a 204 (the page polls about this often)
@@ -115,6 +120,8 @@ def main() -> None:
                         refusals += 1
                         time.sleep(ASK_EVERY_SECONDS)
                     waits.append(time.perf_counter() - answered_at)
+            status = read_status(tmp / "run")  # what the labelling cost the primitive's learning
+            n_batches = json.loads((tmp / "run" / "config.json").read_text())["n_batches"]
         finally:
             for process in reversed(processes):
                 os.killpg(process.pid, signal.SIGTERM)
@@ -126,6 +133,9 @@ def main() -> None:
         "answers": answers, "refusals_204": refusals,
         "wait_p50_s": round(float(np.percentile(waits, 50)), 3), "wait_p99_s": round(float(np.percentile(waits, 99)), 3),
         "wait_max_s": round(max(waits), 3), "waits_over_10_s": sum(w > 10 for w in waits),
+        "episodes": status["episodes"], "sac_updates": status["sac_updates"],
+        # below 1: batches put off for the labeller and not yet paid back (at most --max-owed-episodes' worth)
+        "sac_batches_run_share": round(status["sac_updates"] / max(1, status["episodes"] * n_batches), 3),
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     print(json.dumps(result))
