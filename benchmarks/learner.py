@@ -359,6 +359,11 @@ def plot(results: list[dict], path: Path, env: str) -> None:
     accuracy_ax.axhline(0.5, color="grey", lw=0.5)
     for ax in (success_ax, accuracy_ax):  # 40k, not 40000 (six-digit step counts run into each other)
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
+    if not any(learns_from_labels(r) for r in results):  # HIER alone, say: two empty panels would puzzle
+        for ax in (labels_ax, accuracy_ax):
+            ax.set_xticks([])
+            ax.text(0.5, 0.75, "no variant here learns from labels", ha="center", va="center",
+                    transform=ax.transAxes, color="grey")
     fig.tight_layout()
     # below the panels: variant names with their flags are long, and inside a panel they squeeze it
     handles, labels = success_ax.get_legend_handles_labels()
