@@ -31,7 +31,7 @@ import viser.transforms as vtf
 from trainer.legend import GOAL_RGBA, SUBGOAL_RGBA
 from app.viewer import RolloutPublisher
 from app.viewer.scene import ModelScene
-from app.viewer.view import PAIR_RGB, ResearchView, Track, distance_rgb, rgb
+from app.viewer.view import CAPTION_MERGE_DISTANCE, PAIR_RGB, ResearchView, Track, distance_rgb, rgb, subgoal_captions
 from db import Store
 from trainer.config import TrainConfig
 from trainer.sac import SACConfig
@@ -101,6 +101,31 @@ def test_the_distance_scale_reads_by_lightness_alone():
     assert distance_rgb(np.zeros((2, 3))).shape == (2, 3, 3)
 
 
+def expand(caption: str) -> list[int]:
+    """"1–3, 5" → [1, 2, 3, 5]."""
+    numbers = []
+    for run in caption.split(", "):
+        first, _, last = run.partition("–")
+        numbers += list(range(int(first), int(last or first) + 1))
+    return numbers
+
+
+def test_subgoal_numbers_never_print_over_each_other():
+    """Subgoals at about one point share one caption; captions drawn stay CAPTION_MERGE_DISTANCE apart."""
+    d = CAPTION_MERGE_DISTANCE
+    points = np.array([[0, 0, 0], [0.3 * d, 0, 0], [0.6 * d, 0, 0], [5 * d, 0, 0], [0, 0.5 * d, 0], [5 * d, 0.2 * d, 0],
+                       [10 * d, 0, 0]])
+    assert subgoal_captions(points) == ["1–3, 5", "", "", "4, 6", "", "", "7"]
+    assert subgoal_captions(np.zeros((15, 3))) == ["1–15"] + [""] * 14  # π_U at the goal all episode
+    assert subgoal_captions(np.arange(4)[:, None] * np.array([[2 * d, 0, 0]])) == ["1", "2", "3", "4"]
+    rng = np.random.default_rng(0)
+    points = rng.uniform(0, 4 * d, (40, 3))
+    captions = subgoal_captions(points)
+    shown = points[[bool(c) for c in captions]]
+    gaps = np.linalg.norm(shown[:, None] - shown[None], axis=-1)[np.triu_indices(len(shown), 1)]
+    assert gaps.min() >= d and sorted(n for c in captions if c for n in expand(c)) == list(range(1, 41))
+
+
 def test_geometry_sizes_match_the_mujoco_model(server):
     model = small_model()
     scene = ModelScene(server, model)
@@ -142,6 +167,44 @@ def test_fixed_geoms_follow_the_models_switches(server):
     assert np.ptp(fixed_instance_points(scene, model.geom("fixed_sphere").id), axis=0).max() > 0
     group = next(g for g in scene.fixed_groups if box in g.geom_ids)
     assert tuple(group.handle.batched_colors[list(group.geom_ids).index(box)]) == (1, 2, 3)
+
+
+def test_textured_fixed_geoms_keep_their_image_and_collision_geoms_are_not_drawn(server):
+    """As MuJoCo draws them in the clips: a geom in group 4 (the kitchen's blue collision boxes) is not
+    drawn; a box whose material has a one-image cube texture gets that image on each face (UVs spanning
+    it once per face), and keeps it when show_fixed tints the others, while still hiding by scale 0."""
+    pixels = np.zeros((4, 4, 3), np.uint8)
+    pixels[:2] = (200, 30, 30)  # top rows red, bottom rows blue: the image's orientation shows
+    pixels[2:] = (30, 30, 200)
+    png = io.BytesIO()
+    from PIL import Image
+    Image.fromarray(pixels).save(png, format="PNG")
+    xml = """<mujoco><asset><texture name="metal" type="cube" file="metal.png"/>
+      <material name="metal" texture="metal"/></asset><worldbody>
+      <geom name="textured" type="box" size="0.1 0.2 0.3" material="metal"/>
+      <geom name="plain" type="box" size="0.1 0.1 0.1" pos="1 0 0" rgba="0 1 0 1"/>
+      <geom name="collision" type="box" size="0.1 0.1 0.1" pos="2 0 0" group="4" rgba="0.3 0.3 1 0.5"/>
+    </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml, {"metal.png": png.getvalue()})
+    scene = ModelScene(server, model)
+    textured, plain, collision = (model.geom(name).id for name in ("textured", "plain", "collision"))
+    assert all(collision not in g.geom_ids for g in scene.fixed_groups)
+    group = next(g for g in scene.fixed_groups if textured in g.geom_ids)
+    assert group.textured and not next(g for g in scene.fixed_groups if plain in g.geom_ids).textured
+    drawn = trimesh.load(io.BytesIO(group.handle.glb_data), file_type="glb", force="mesh")
+    image = np.asarray(drawn.visual.material.baseColorTexture.convert("RGB"))
+    np.testing.assert_array_equal(image, pixels)  # the file's image, its rows the right way up
+    uv = np.asarray(drawn.visual.uv)
+    assert uv.min() == pytest.approx(0.0, abs=1e-6) and uv.max() == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(np.ptp(drawn.vertices, axis=0), [0.2, 0.4, 0.6], rtol=1e-5)  # its size, as before
+    side = np.repeat(drawn.face_normals[:, 0] > 0.9, 3)  # the +x face's corners: the image's top up (v = 1 at z max)
+    corners = drawn.vertices[drawn.faces.ravel()][side]
+    np.testing.assert_allclose(uv[drawn.faces.ravel()][side][:, 1], (corners[:, 2] + 0.3) / 0.6, atol=1e-6)
+    visible = np.ones(model.ngeom, bool)
+    visible[textured] = False
+    scene.show_fixed(visible, np.full((model.ngeom, 3), 7, np.uint8))
+    assert np.all(group.handle.batched_scales == 0)
+    assert tuple(next(g for g in scene.fixed_groups if plain in g.geom_ids).handle.batched_colors[0]) == (7, 7, 7)
 
 
 # ---- a real training run --------------------------------------------------------------------------
@@ -216,11 +279,15 @@ def test_live_rollout_puts_goal_subgoals_path_and_distances_in_the_scene(trained
     np.testing.assert_allclose(nodes["/live/goal"].position, episode.desired_goal, atol=1e-6)
     assert tuple(nodes["/live/goal"].color) == rgb(GOAL_RGBA)
     assert len(episode.subgoals) == 15
+    captions = subgoal_captions(episode.subgoals)
     for i, subgoal in enumerate(episode.subgoals):
         sphere = nodes[f"/live/subgoals/{i}"]
         np.testing.assert_allclose(sphere.position, subgoal, atol=1e-6)
         assert sphere.visible and tuple(sphere.color) == rgb(SUBGOAL_RGBA)
-        assert nodes[f"/live/subgoals/{i}/label"].text == str(i + 1)
+        label = nodes[f"/live/subgoals/{i}/label"]
+        assert label.visible == bool(captions[i]) and (label.text == captions[i] or not captions[i])
+    shown = [i for i, c in enumerate(captions) if c]  # every subgoal's number is in exactly one shown caption
+    assert shown[0] == 0 and sorted(n for i in shown for n in expand(captions[i])) == list(range(1, 16))
     path = nodes["/live/path"].points
     np.testing.assert_allclose(path[:, 0], episode.achieved[:-1], atol=1e-6)
     np.testing.assert_allclose(path[:, 1], episode.achieved[1:], atol=1e-6)

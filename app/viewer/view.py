@@ -57,6 +57,9 @@ SUBGOAL_RADIUS = 0.012
 GHOST_RADIUS = 0.018
 ACTIVE_SUBGOAL_SCALE = 1.6
 """The subgoal being chased at the slider's step is drawn this much larger."""
+CAPTION_MERGE_DISTANCE = 2.5 * SUBGOAL_RADIUS
+"""Subgoals closer than this (m) to an earlier captioned one share its caption ("1–3, 7"), so the
+numbers never print over each other where π_U proposes about the same point again and again."""
 PATH_RGB = (40, 40, 40)
 PAIR_RGB = {"left": (255, 140, 0), "right": (150, 60, 220)}
 """The two segments of a pair: orange (left, segment 1) and purple (right, segment 2)."""
@@ -96,6 +99,29 @@ def distance_rgb(distance: np.ndarray) -> np.ndarray:
 
     x = np.clip(np.asarray(distance, np.float64) / DISTANCE_SCALE, 0.0, 1.0)
     return (colormaps[DISTANCE_COLORMAP](x)[..., :3] * 255).round().astype(np.uint8)
+
+
+def number_ranges(numbers: list[int]) -> str:
+    """Ascending integers as runs: [1, 2, 3, 5, 7, 8] → "1–3, 5, 7–8"."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and n == runs[-1][-1] + 1:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}–{r[-1]}" for r in runs)
+
+
+def subgoal_captions(points: np.ndarray, within: float = CAPTION_MERGE_DISTANCE) -> list[str]:
+    """One caption per subgoal (numbered from 1, in order) such that no two captions are drawn
+    closer than ``within``: a subgoal that near an earlier captioned one adds its number to that
+    caption and gets an empty one. ``points``: (H, 3)."""
+    points = np.asarray(points, np.float64)
+    members: dict[int, list[int]] = {}  # captioned subgoal -> the numbers its caption carries
+    for i, point in enumerate(points):
+        near = next((a for a in members if np.linalg.norm(points[a] - point) < within), None)
+        members.setdefault(i if near is None else near, []).append(i + 1)
+    return [number_ranges(members[i]) if i in members else "" for i in range(len(points))]
 
 
 @dataclasses.dataclass
@@ -140,8 +166,8 @@ class Track:
 class TrackNodes:
     """The scene nodes of one trajectory under ``root``, created once and moved in place.
 
-    ``goal``, ``subgoals/{i}`` (numbered spheres with a label), ``path`` (the achieved path as line
-    segments), ``distances`` (subgoal → achieved goal k steps later, coloured by distance),
+    ``goal``, ``subgoals/{i}`` (numbered spheres, captioned by ``subgoal_captions``), ``path`` (the
+    achieved path as line segments), ``distances`` (subgoal → achieved goal k steps later, coloured by distance),
     ``reached`` (those achieved points) and ``ghost`` (where the gripper is at the slider's step).
     """
 
@@ -181,10 +207,12 @@ class TrackNodes:
         self.active = -1
         self.goal.position = xyz(track.desired_goal)
         subgoals, achieved, reached = xyz(track.subgoals), xyz(track.achieved), xyz(track.reached)
-        for i, sphere in enumerate(self.subgoals):
+        captions = subgoal_captions(subgoals)
+        for i, (sphere, label) in enumerate(zip(self.subgoals, self.labels)):
             sphere.visible = i < count
             if i < count:
                 sphere.position = subgoals[i]
+                label.text, label.visible = captions[i] or str(i + 1), bool(captions[i])
         self.path.points = np.stack([achieved[:-1], achieved[1:]], axis=1)
         self.distances.points = np.stack([subgoals, reached], axis=1)
         self.distances.colors = np.repeat(distance_rgb(track.distances)[:, None], 2, axis=1)
