@@ -46,30 +46,33 @@ def geom_mesh(model: mujoco.MjModel, geom_id: int) -> trimesh.Trimesh:
     return create_primitive_mesh(model, geom_id)
 
 
-def cube_texture_image(model: mujoco.MjModel, geom_id: int) -> Image.Image | None:
-    """The image of the geom's material's cube texture when one image covers all six faces (a cube
-    texture read from one file: width = height), else None."""
+def cube_texture(model: mujoco.MjModel, geom_id: int) -> int:
+    """The id of the geom's material's cube texture when one image covers all six faces (a cube
+    texture read from one file: width = height), else -1."""
     material = int(model.geom_matid[geom_id])
-    if material < 0:
-        return None
-    texture = int(model.mat_texid[material, int(mujoco.mjtTextureRole.mjTEXROLE_RGB)])
+    texture = int(model.mat_texid[material, int(mujoco.mjtTextureRole.mjTEXROLE_RGB)]) if material >= 0 else -1
     if (texture < 0 or int(model.tex_type[texture]) != int(mujoco.mjtTexture.mjTEXTURE_CUBE)
             or model.tex_width[texture] != model.tex_height[texture] or model.tex_nchannel[texture] < 3):
-        return None
+        return -1
+    return texture
+
+
+def texture_image(model: mujoco.MjModel, texture: int) -> Image.Image:
+    """A texture's RGB pixels as an image, rows as in the file (top first)."""
     width, height, channels, start = (int(model.tex_width[texture]), int(model.tex_height[texture]),
                                       int(model.tex_nchannel[texture]), int(model.tex_adr[texture]))
     pixels = model.tex_data[start:start + width * height * channels].reshape(height, width, channels)
-    return Image.fromarray(np.ascontiguousarray(pixels[..., :3]).astype(np.uint8))  # rows as in the file, top first
+    return Image.fromarray(np.ascontiguousarray(pixels[..., :3]).astype(np.uint8))
 
 
 def textured_mesh(model: mujoco.MjModel, geom_id: int) -> trimesh.Trimesh | None:
-    """The geom's mesh with its cube texture's image (``cube_texture_image``) projected onto each
+    """The geom's mesh with its cube texture's image (``cube_texture``) projected onto each
     triangle along the axis its normal is closest to (box projection, in the geom's frame: a box gets
     the image once per face, as MuJoCo draws it; its top at the face's higher coordinate, trimesh's
     v = 1), repeated ``texrepeat`` times across the geom (per metre with ``texuniform``); None when
     the geom has no such texture."""
-    image = cube_texture_image(model, geom_id)
-    if image is None:
+    texture = cube_texture(model, geom_id)
+    if texture < 0:
         return None
     mesh = geom_mesh(model, geom_id)
     material = int(model.geom_matid[geom_id])
@@ -81,7 +84,7 @@ def textured_mesh(model: mujoco.MjModel, geom_id: int) -> trimesh.Trimesh | None
     uv = coords * repeat if model.mat_texuniform[material] else coords / np.maximum(extent, 1e-9) * repeat
     textured = trimesh.Trimesh(corners.reshape(-1, 3), np.arange(3 * len(corners)).reshape(-1, 3), process=False)
     textured.visual = trimesh.visual.TextureVisuals(uv=uv.reshape(-1, 2), material=trimesh.visual.material.PBRMaterial(
-        baseColorFactor=np.clip(model.mat_rgba[material], 0, 1), baseColorTexture=image,
+        baseColorFactor=np.clip(model.mat_rgba[material], 0, 1), baseColorTexture=texture_image(model, texture),
         metallicFactor=0.0, roughnessFactor=1.0))
     return textured
 
@@ -130,8 +133,8 @@ class ModelScene:
         model = self.model
         by_geometry: dict[tuple, list[int]] = {}
         for g in self.fixed_geoms:
-            texture = int(model.geom_matid[g]) if cube_texture_image(model, g) is not None else -1
-            key = (int(model.geom_type[g]), int(model.geom_dataid[g]), tuple(np.round(model.geom_size[g], 6)), texture)
+            key = (int(model.geom_type[g]), int(model.geom_dataid[g]), tuple(np.round(model.geom_size[g], 6)),
+                   int(model.geom_matid[g]) if cube_texture(model, g) >= 0 else -1)
             by_geometry.setdefault(key, []).append(int(g))
         colors = (np.clip(geom_rgba(model)[:, :3], 0, 1) * 255).astype(np.uint8)
         groups = []
