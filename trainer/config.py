@@ -394,7 +394,9 @@ MAZE_BRANCH = {"pairing": "branch", "branch_against": "mode", "branch_near": 3, 
 from the saved state beside π_U's mode, k steps each, so a label compares subgoals from one state; of
 the 3 pairs a branch step makes, the one whose implied preference under π_U is nearest 0.5 is sent
 (active selection), so the labels last the run. Measured (benchmarks/LEARNER.md, eleventh round): 0.81 over 3 seeds
-in 45 minutes with about 650–830 labels, against 0.78 with every pair sent and 1,000 labels."""
+in 45 minutes with about 650–830 labels, against 0.78 with every pair sent and 1,000 labels. On a VM 2.5× as
+fast (twenty-fifth round) the 1,000 labels are spent by 255k env steps, and the random pick of the same pool
+scores about as well (0.785 against 0.805, 2 seeds each); every pair labelled, without a budget, 0.817."""
 PNP_GRASPED = {"grasped_start": 0.5}
 """pick_and_place's training resets by default, for every algo: half start with the block held and
 lifted (the demonstration's grasped state) under the reset's goal, as HER's did; evaluation starts from
