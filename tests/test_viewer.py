@@ -27,6 +27,7 @@ import torch
 import trimesh
 import viser
 import viser.transforms as vtf
+from PIL import Image
 
 from trainer.legend import GOAL_RGBA, SUBGOAL_RGBA
 from app.viewer import RolloutPublisher
@@ -177,7 +178,6 @@ def test_textured_fixed_geoms_keep_their_image_and_collision_geoms_are_not_drawn
     pixels[:2] = (200, 30, 30)  # top rows red, bottom rows blue: the image's orientation shows
     pixels[2:] = (30, 30, 200)
     png = io.BytesIO()
-    from PIL import Image
     Image.fromarray(pixels).save(png, format="PNG")
     xml = """<mujoco><asset><texture name="metal" type="cube" file="metal.png"/>
       <material name="metal" texture="metal"/></asset><worldbody>

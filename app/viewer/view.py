@@ -212,7 +212,9 @@ class TrackNodes:
             sphere.visible = i < count
             if i < count:
                 sphere.position = subgoals[i]
-                label.text, label.visible = captions[i] or str(i + 1), bool(captions[i])
+                label.visible = bool(captions[i])
+                if captions[i]:
+                    label.text = captions[i]
         self.path.points = np.stack([achieved[:-1], achieved[1:]], axis=1)
         self.distances.points = np.stack([subgoals, reached], axis=1)
         self.distances.colors = np.repeat(distance_rgb(track.distances)[:, None], 2, axis=1)
