@@ -230,6 +230,13 @@ def learns_from_labels(result: dict) -> bool:
     return config.get("algo") in LABEL_LEARNERS and config.get("higher_updates", 1) > 0
 
 
+def labels_column(rows: list[dict]) -> str:
+    """The summary's "labels (mean)": the teacher answers every cell's pairs, but for a variant that
+    learns nothing from them (hac, raps, dac, hier, goal-only) the count says so rather than pass for labels used."""
+    mean = f"{np.mean([r['labels'] for r in rows]):,.0f}"
+    return mean if any(learns_from_labels(r) for r in rows) else f"{mean} answered, none used"
+
+
 def table_row(result: dict) -> dict:
     """A cell's row of ENV.csv: its scores, without its curve and folder."""
     return {k: v for k, v in result.items() if k not in ("curve", "run_dir")}
@@ -294,7 +301,7 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
         low, high = bootstrap_interval(success, rng)
         lines.append(f"| {variant} | {len(rows)} | {np.mean(success):.3f} | [{low:.3f}, {high:.3f}] | "
                      f"{', '.join(f'{s:.2f}' for s in success)} | {np.mean([r['env_steps'] for r in rows]):,.0f} | "
-                     f"{np.mean([r['labels'] for r in rows]):,.0f} | "
+                     f"{labels_column(rows)} | "
                      f"{', '.join(format(labels_to_reach(r['curve']), '.0f') if learns_from_labels(r) else '–' for r in rows)} | "
                      f"{np.mean([r['subgoal_distance'] for r in rows]):.3f} | {goal_column(rows)} |")
     kinds = sorted({k for r in results for k in r if k.startswith("by_goal_")})
