@@ -233,8 +233,9 @@ def learns_from_labels(result: dict) -> bool:
 def labels_column(rows: list[dict]) -> str:
     """The summary's "labels (mean)": the teacher answers every cell's pairs, but for a variant that
     learns nothing from them (hac, raps, dac, hier, goal-only) the count says so rather than pass for labels used."""
-    mean = f"{np.mean([r['labels'] for r in rows]):,.0f}"
-    return mean if any(learns_from_labels(r) for r in rows) else f"{mean} answered, none used"
+    mean = np.mean([r["labels"] for r in rows])
+    unused = bool(mean > 0) and not any(learns_from_labels(r) for r in rows)  # dac's pairs go unlabelled: plain 0
+    return f"{mean:,.0f}" + " answered, none used" * unused
 
 
 def table_row(result: dict) -> dict:

@@ -284,7 +284,7 @@ def test_cells_get_their_tasks_defaults_and_print_the_command_that_trains_them(t
 
 
 def test_learner_collect_merges_records_and_says_which_labels_nothing_learnt_from(tmp_path):
-    """benchmarks/learner.py --collect on two committed records (a DIPPER cell and a HAC + RAPS pair):
+    """benchmarks/learner.py --collect on three committed records (DIPPER, HAC + RAPS, DAC + HIER):
     one table with each cell's score as recorded, and the label counts of the algos that train nothing on
     labels marked as such, while DIPPER's stand as labels used."""
     import subprocess
@@ -293,14 +293,15 @@ def test_learner_collect_merges_records_and_says_which_labels_nothing_learnt_fro
     root = Path(__file__).resolve().parents[1]
     records = root / "benchmarks" / "records"
     done = subprocess.run([sys.executable, "benchmarks/learner.py", "--env", "maze", "--collect",
-                           str(records / "maze-r25d"), str(records / "maze-r26a"), "--out", str(tmp_path)],
+                           str(records / "maze-r25d"), str(records / "maze-r26a"), str(records / "maze-r27a"), "--out", str(tmp_path)],
                           cwd=root, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     rows = {line.split(" | ")[0].strip("| "): [c.strip() for c in line.strip("|").split("|")]
             for line in (tmp_path / "maze_summary.md").read_text().splitlines()
             if line.startswith("| ") and not line.startswith("| variant") and not line.startswith("| ---")}
-    assert set(rows) == {"dipper", "hac", "raps"}
+    assert set(rows) == {"dipper", "hac", "raps", "dac", "hier"}
     assert rows["dipper"][2] == "0.810" and rows["hac"][2] == "0.120" and rows["raps"][2] == "0.310"
     assert rows["dipper"][6] == "1,000"
-    assert rows["hac"][6] == rows["raps"][6] == "1,000 answered, none used"
+    assert rows["hac"][6] == rows["raps"][6] == rows["hier"][6] == "1,000 answered, none used"
+    assert rows["dac"][6] == "0"  # no pair of dac's is put to the teacher
     assert (tmp_path / "maze.png").stat().st_size > 10_000
