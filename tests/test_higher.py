@@ -299,9 +299,9 @@ def test_branch_near_draws_only_cells_a_few_maze_steps_from_the_gripper(tmp_path
     assert all(0 <= steps[cell] <= 2 for cell in cells), sorted({int(steps[cell]) for cell in cells})
     assert len(set(cells)) >= 4
     inputs = trainer.higher_inputs(obs["observation"], obs["desired_goal"])
-    for branch in near[:5]:
-        assert branch.behaviour_logp == pytest.approx(
-            float(trainer.policy.log_prob(inputs, torch.as_tensor(branch.subgoal))), abs=1e-5)
+    with torch.no_grad():
+        logps = [float(trainer.policy.log_prob(inputs, torch.as_tensor(b.subgoal))) for b in near[:5]]
+    assert [b.behaviour_logp for b in near[:5]] == pytest.approx(logps, abs=1e-5)
     anywhere = [trainer.propose_subgoal(obs, True)[0] for _ in range(60)]
     assert max(steps[tuple(int(v) for v in maze.point_cell(g))] for g in anywhere) > 2
     trainer.store.close()
