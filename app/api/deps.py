@@ -6,7 +6,7 @@ from __future__ import annotations
 import datetime as dt
 import secrets
 from collections.abc import Callable
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -68,11 +68,7 @@ _annotator_bearer = HTTPBearer(
 )
 
 
-async def annotator_of_request(
-    settings: SettingsDep,
-    store: StoreDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_annotator_bearer)],
-) -> str | None:
+def _authenticated(settings: Settings, store: Store, credentials: HTTPAuthorizationCredentials | None) -> str | None:
     """With ``--auth tokens``: the annotator whose token the request carries (401 without one that the
     store knows). With ``--auth none``: None, any name labels."""
     if settings.auth != "tokens":
@@ -98,7 +94,36 @@ async def annotator_of_request(
     return name
 
 
+_AnnotatorCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_annotator_bearer)]
+
+
+async def annotator_of_request(settings: SettingsDep, store: StoreDep, credentials: _AnnotatorCredentials) -> str | None:
+    """The annotator a request's token names (``--auth tokens``), or None (``--auth none``)."""
+    return _authenticated(settings, store, credentials)
+
+
 AnnotatorTokenDep = Annotated[str | None, Depends(annotator_of_request)]
+
+
+class LabellingContext(NamedTuple):
+    """What the two requests of every label (``GET /api/pairs/next``, ``POST /api/labels``) need, as
+    one dependency: FastAPI's per-request cost grows with the dependencies it solves (about half the
+    server's CPU under 32 labellers went to ``solve_dependencies`` with these as five), and these two
+    requests are nearly all of the load."""
+
+    store: Store
+    settings: Settings
+    now: dt.datetime
+    authenticated: str | None  # as AnnotatorTokenDep
+
+
+async def labelling_context(request: Request, credentials: _AnnotatorCredentials) -> LabellingContext:
+    state = request.app.state
+    return LabellingContext(state.store, state.settings, state.clock(),
+                            _authenticated(state.settings, state.store, credentials))
+
+
+LabellingDep = Annotated[LabellingContext, Depends(labelling_context)]
 
 
 def check_named(authenticated: str | None, named: str) -> None:

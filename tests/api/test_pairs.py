@@ -206,3 +206,20 @@ def test_a_pair_says_whether_its_clips_start_alike(client, store, make_segment):
     missing = client.get("/api/pairs/999")
     assert missing.status_code == 404 and "pair 999 does not exist" in missing.json()["detail"]
     assert client.get("/api/pairs/0").status_code == 422
+
+
+def test_the_two_requests_of_a_label_solve_two_dependencies():
+    """FastAPI's per-request cost grows with the dependencies it solves (half the server's CPU under
+    32 labellers with five of them, benchmarks/api.py): the hot pair keeps one context dependency
+    (store, settings, clock, token check) over the bearer-token scheme the OpenAPI page documents."""
+    from fastapi.dependencies.utils import get_dependant
+
+    from app.api.routes.labels import create_label
+    from app.api.routes.pairs import next_pair as next_pair_endpoint
+
+    def calls(dependant):
+        return [d.call for d in dependant.dependencies] + [c for d in dependant.dependencies for c in calls(d)]
+
+    for path, endpoint in ((NEXT, next_pair_endpoint), ("/api/labels", create_label)):
+        names = [getattr(call, "__name__", type(call).__name__) for call in calls(get_dependant(path=path, call=endpoint))]
+        assert names == ["labelling_context", "HTTPBearer"], (path, names)

@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import AdminDep, AnnotatorTokenDep, NowDep, SettingsDep, StoreDep, check_named
+from app.api.deps import AdminDep, AnnotatorTokenDep, LabellingDep, NowDep, SettingsDep, StoreDep, check_named
 from app.api.schemas import ANNOTATOR_PATTERN, MAX_ID, AnnotatorName, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
 from db import (
     AlreadyRetractedError,
@@ -46,7 +46,7 @@ SQLite waits for its lock (``db.store.SQLITE_TIMEOUT_S``), so the store's own er
         status.HTTP_503_SERVICE_UNAVAILABLE: {"model": ErrorOut, "description": "the store failed: nothing stored, retry"},
     },
 )
-async def create_label(body: LabelIn, store: StoreDep, now: NowDep, authenticated: AnnotatorTokenDep) -> LabelCreated:
+async def create_label(body: LabelIn, context: LabellingDep) -> LabelCreated:
     """One annotator's answer for one pair: `left` (segment 1 better), `right`, `equal` or `skip`.
 
     `shown_at` is taken from the lease `GET /api/pairs/next` gave this annotator (null if the pair
@@ -56,6 +56,7 @@ async def create_label(body: LabelIn, store: StoreDep, now: NowDep, authenticate
     `dipper serve --auth tokens` it needs the annotator's token, and takes a label only for a pair
     `GET /api/pairs/next` handed to that annotator (409 otherwise).
     """
+    store, _, now, authenticated = context
     check_named(authenticated, body.annotator)
     if authenticated is not None and not store.was_handed(body.pair_id, body.annotator):
         if store.pair(body.pair_id) is None:

@@ -5,7 +5,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, BackgroundTasks, HTTPException, Path, Query, Response, status
 
-from app.api.deps import AnnotatorTokenDep, NowDep, SettingsDep, StoreDep, check_named
+from app.api.deps import LabellingDep, StoreDep, check_named
 from app.api.schemas import ANNOTATOR_PATTERN, MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
 from db import shared_start
 
@@ -29,13 +29,10 @@ def clip_ref(segment_id: int) -> ClipRef:
     },
 )
 async def next_pair(
-    store: StoreDep,
-    settings: SettingsDep,
-    now: NowDep,
+    context: LabellingDep,
     annotator: Annotated[AnnotatorName, Query(description="who will label; 1 to 128 characters",
                                                pattern=ANNOTATOR_PATTERN)],
     background: BackgroundTasks,
-    authenticated: AnnotatorTokenDep,
 ) -> NextPairOut | Response:
     """The pair this annotator should label next, leased to them for `lease_seconds` (default 60).
 
@@ -48,6 +45,7 @@ async def next_pair(
     forms a feedback round at its next label poll instead of waiting for `--feedback-every` episodes.
     With `dipper serve --auth tokens` it needs `Authorization: Bearer <the annotator's token>`.
     """
+    store, settings, now, authenticated = context
     check_named(authenticated, annotator)
     # On the event loop, not the thread pool: leases are in memory and the store only reads the
     # few pairs and labels added since the last call (db/pair_queue.py), far less than a thread hop.
