@@ -107,9 +107,9 @@ AnnotatorTokenDep = Annotated[str | None, Depends(annotator_of_request)]
 
 class LabellingContext(NamedTuple):
     """What the two requests of every label (``GET /api/pairs/next``, ``POST /api/labels``) need, as
-    one dependency: FastAPI's per-request cost grows with the dependencies it solves (about half the
-    server's CPU under 32 labellers went to ``solve_dependencies`` with these as five), and these two
-    requests are nearly all of the load."""
+    one dependency: FastAPI's per-request cost grows with the dependencies it solves (under 32
+    labellers ``solve_dependencies`` took 30 % of the event loop's samples with these as five
+    dependencies, 19 % as one; benchmarks/api.py), and these two requests are nearly all of the load."""
 
     store: Store
     settings: Settings

@@ -209,8 +209,8 @@ def test_a_pair_says_whether_its_clips_start_alike(client, store, make_segment):
 
 
 def test_the_two_requests_of_a_label_solve_two_dependencies():
-    """FastAPI's per-request cost grows with the dependencies it solves (half the server's CPU under
-    32 labellers with five of them, benchmarks/api.py): the hot pair keeps one context dependency
+    """FastAPI's per-request cost grows with the dependencies it solves (30 % of the server's event
+    loop under 32 labellers with five of them, 19 % with one; benchmarks/api.py): the hot pair keeps one context dependency
     (store, settings, clock, token check) over the bearer-token scheme the OpenAPI page documents."""
     from fastapi.dependencies.utils import get_dependant
 
