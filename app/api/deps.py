@@ -118,9 +118,8 @@ class LabellingContext(NamedTuple):
 
 
 async def labelling_context(request: Request, credentials: _AnnotatorCredentials) -> LabellingContext:
-    state = request.app.state
-    return LabellingContext(state.store, state.settings, state.clock(),
-                            _authenticated(state.settings, state.store, credentials))
+    store, settings = await get_store(request), await get_settings(request)
+    return LabellingContext(store, settings, await get_now(request), _authenticated(settings, store, credentials))
 
 
 LabellingDep = Annotated[LabellingContext, Depends(labelling_context)]
