@@ -107,9 +107,11 @@ AnnotatorTokenDep = Annotated[str | None, Depends(annotator_of_request)]
 
 class LabellingContext(NamedTuple):
     """What the two requests of every label (``GET /api/pairs/next``, ``POST /api/labels``) need, as
-    one dependency: FastAPI's per-request cost grows with the dependencies it solves (under 32
-    labellers ``solve_dependencies`` took 30 % of the event loop's samples with these as five
-    dependencies, 19 % as one; benchmarks/api.py), and these two requests are nearly all of the load."""
+    one dependency with no dependencies of its own: FastAPI's per-request cost grows with the
+    dependencies it solves (under 32 labellers ``solve_dependencies`` took 30 % of the event loop's
+    samples with these as five dependencies, 19 % as one over the bearer scheme; benchmarks/api.py),
+    and these two requests are nearly all of the load. The annotator scheme is called, not solved:
+    the routes declare it in /openapi.json with ``ANNOTATOR_SECURITY``."""
 
     store: Store
     settings: Settings
@@ -117,12 +119,15 @@ class LabellingContext(NamedTuple):
     authenticated: str | None  # as AnnotatorTokenDep
 
 
-async def labelling_context(request: Request, credentials: _AnnotatorCredentials) -> LabellingContext:
+async def labelling_context(request: Request) -> LabellingContext:
     store, settings = await get_store(request), await get_settings(request)
+    credentials = await _annotator_bearer(request)
     return LabellingContext(store, settings, await get_now(request), _authenticated(settings, store, credentials))
 
 
 LabellingDep = Annotated[LabellingContext, Depends(labelling_context)]
+# what the annotator scheme as a dependency would put in a route's operation (``openapi_extra``)
+ANNOTATOR_SECURITY = {"security": [{_annotator_bearer.scheme_name: []}]}
 
 
 def check_named(authenticated: str | None, named: str) -> None:

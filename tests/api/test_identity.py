@@ -150,3 +150,9 @@ def test_the_openapi_page_documents_both_bearer_schemes(client):
     assert {"200", "204", "401", "403", "422"} <= next_codes
     assert {"201", "401", "403", "404", "409"} <= set(schema["paths"][LABELS]["post"]["responses"])
     assert {"201", "401", "409", "422"} <= set(schema["paths"][ANNOTATORS]["post"]["responses"])
+
+
+def test_with_tokens_the_openapi_page_says_the_annotator_routes_need_the_token(tokens_client):
+    paths = tokens_client.get("/openapi.json").json()["paths"]
+    for path, method in ((NEXT, "get"), (LABELS, "post"), (LABELS + "/{label_id}", "delete")):
+        assert paths[path][method]["security"] == [{"annotator token": []}], path

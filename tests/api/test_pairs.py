@@ -208,10 +208,11 @@ def test_a_pair_says_whether_its_clips_start_alike(client, store, make_segment):
     assert client.get("/api/pairs/0").status_code == 422
 
 
-def test_the_two_requests_of_a_label_solve_two_dependencies():
+def test_the_two_requests_of_a_label_solve_one_dependency(client):
     """FastAPI's per-request cost grows with the dependencies it solves (30 % of the server's event
-    loop under 32 labellers with five of them, 19 % with one; benchmarks/api.py): the hot pair keeps one context dependency
-    (store, settings, clock, token check) over the bearer-token scheme the OpenAPI page documents."""
+    loop under 32 labellers with five of them, 19 % with one over the bearer scheme; benchmarks/api.py):
+    the hot pair solves one context dependency (store, settings, clock, token check), which calls the
+    annotator scheme itself, and /openapi.json still says each takes the annotator token."""
     from fastapi.dependencies.utils import get_dependant
 
     from app.api.routes.labels import create_label
@@ -220,6 +221,10 @@ def test_the_two_requests_of_a_label_solve_two_dependencies():
     def calls(dependant):
         return [d.call for d in dependant.dependencies] + [c for d in dependant.dependencies for c in calls(d)]
 
-    for path, endpoint in ((NEXT, next_pair_endpoint), ("/api/labels", create_label)):
+    schema = client.get("/openapi.json").json()
+    for path, method, endpoint in ((NEXT, "get", next_pair_endpoint), ("/api/labels", "post", create_label)):
         names = [getattr(call, "__name__", type(call).__name__) for call in calls(get_dependant(path=path, call=endpoint))]
-        assert names == ["labelling_context", "HTTPBearer"], (path, names)
+        assert names == ["labelling_context"], (path, names)
+        # --auth none (this client): the token is optional, as on the routes that solve the scheme
+        assert schema["paths"][path][method]["security"] == [{}, {"annotator token": []}], path
+    assert schema["paths"]["/api/labels/{label_id}"]["delete"]["security"] == [{}, {"annotator token": []}]

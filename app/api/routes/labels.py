@@ -8,7 +8,9 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import AdminDep, AnnotatorTokenDep, LabellingDep, NowDep, SettingsDep, StoreDep, check_named
+from app.api.deps import (
+    ANNOTATOR_SECURITY, AdminDep, AnnotatorTokenDep, LabellingDep, NowDep, SettingsDep, StoreDep, check_named,
+)
 from app.api.schemas import ANNOTATOR_PATTERN, MAX_ID, AnnotatorName, ErrorOut, LabelCreated, LabelIn, LabelRecordOut
 from db import (
     AlreadyRetractedError,
@@ -34,6 +36,7 @@ SQLite waits for its lock (``db.store.SQLITE_TIMEOUT_S``), so the store's own er
     "",
     status_code=status.HTTP_201_CREATED,
     summary="Store one answer",
+    openapi_extra=ANNOTATOR_SECURITY,
     responses={
         status.HTTP_400_BAD_REQUEST: {"model": ErrorOut, "description": "the body is not JSON"},
         status.HTTP_401_UNAUTHORIZED: {"model": ErrorOut, "description": "--auth tokens: no or unknown annotator token"},

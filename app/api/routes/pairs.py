@@ -5,7 +5,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, BackgroundTasks, HTTPException, Path, Query, Response, status
 
-from app.api.deps import LabellingDep, StoreDep, check_named
+from app.api.deps import ANNOTATOR_SECURITY, LabellingDep, StoreDep, check_named
 from app.api.schemas import ANNOTATOR_PATTERN, MAX_ID, AnnotatorName, ClipRef, ErrorOut, NextPairOut, PairOut
 from db import shared_start
 
@@ -19,6 +19,7 @@ def clip_ref(segment_id: int) -> ClipRef:
 @router.get(
     "/next",
     summary="Lease the next pair to label",
+    openapi_extra=ANNOTATOR_SECURITY,
     response_model=NextPairOut,
     responses={
         status.HTTP_204_NO_CONTENT: {"description": "no pair is ready for this annotator now; ask again later "
