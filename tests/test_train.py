@@ -451,10 +451,15 @@ def test_hac_stores_hindsight_actions_and_penalises_missed_tests(tmp_path):
     assert np.all(batch.reward == -k) and np.all(batch.done == 1)
     mixed = trainer.higher_batch(512)
     assert len(mixed.reward) == 512 and 0 < mixed.done.sum() < 512  # penalties in proportion to their share
+    row = trainer.metrics_row(time.perf_counter(), 0)  # metrics.csv: how often tests miss, the penalties' share
+    assert episode.tests == steps and row["hac_missed_share"] == pytest.approx(len(missed) / steps)
+    assert row["hac_penalty_share"] == pytest.approx(len(missed) / (len(missed) + len(trainer.higher_buffer) * steps))
     trainer.store.close()
 
     untested = Trainer(tiny("hac", tmp_path / "untested", hac_test_share=0.0), Store.for_run(tmp_path / "untested"))
     assert untested.train_episode().missed_tests == [] and len(untested.penalties) == 0
+    row = untested.metrics_row(time.perf_counter(), 0)
+    assert math.isnan(row["hac_missed_share"]) and row["hac_penalty_share"] == 0.0
     untested.store.close()
 
 

@@ -103,6 +103,7 @@ class Episode:
     success: bool
     branches: list[Branch] = dataclasses.field(default_factory=list)  # branch pairing: the other subgoals tried
     missed_tests: list[int] = dataclasses.field(default_factory=list)  # hac: tested subgoals the primitive missed
+    tests: int = 0  # hac: how many of its subgoals were tested
 
     def subgoal_distance(self, k: int) -> float:
         """Fig. 3/4 metric: mean ‖g_t − achieved goal k steps later‖."""
@@ -355,7 +356,7 @@ class Trainer:
         self.tb = None  # a torch.utils.tensorboard SummaryWriter when train() runs (run_dir/tb)
         self.last_dpo: dict[str, float] = {}
         self.segment_cache: dict[int, Segment] = {}
-        self.recent = {"success": deque(maxlen=config.log_every), "subgoal_distance": deque(maxlen=config.log_every)}
+        self.recent = {name: deque(maxlen=config.log_every) for name in ("success", "subgoal_distance", "tests", "missed_tests")}
         self.last_losses: dict[str, float] = {}
         self.last_eval: dict[str, float] = {}
 
@@ -547,13 +548,14 @@ class Trainer:
         context = obs["observation"][self.state_dim :].copy()
         states, achieved, actions, replay = [obs["observation"][: self.state_dim]], [obs["achieved_goal"]], [], []
         replay.append(unwrapped.get_replay_state())
-        subgoals, higher_actions, logps, branches, missed = [], [], [], [], []
+        subgoals, higher_actions, logps, branches, missed, tests = [], [], [], [], [], 0
         info = {"is_success": False}
         if self.primitives is not None:
             self.primitives.reset(env)
         for step in range(self.higher_steps):
             # hac's subgoal testing: this subgoal is chased without the primitive's exploration noise
             tested = explore and self.config.algo == "hac" and self.rng.random() < self.config.hac_test_share
+            tests += tested
             explore_here = explore and (explore_subgoals is None or step in explore_subgoals)
             noise_seed = None
             subgoal, higher_action, logp = self.propose_subgoal(obs, explore_here, env=env)
@@ -593,6 +595,7 @@ class Trainer:
             success=bool(info["is_success"]),
             branches=branches,
             missed_tests=missed,
+            tests=tests,
         )
 
     # -- preference data --------------------------------------------------------------------------
@@ -999,11 +1002,16 @@ class Trainer:
         """HIER's and HAC's higher-level SAC batch: hindsight-relabelled transitions, and for hac its
         subgoal-testing penalties in proportion to their share of all higher-level transitions (one
         replay, as HAC keeps them)."""
-        penalties = len(self.penalties) if self.config.algo == "hac" else 0
-        share = penalties / (penalties + len(self.higher_buffer) * self.higher_steps) if penalties else 0.0
-        tested = int(self.rng.binomial(size, share)) if penalties else 0
+        share = self.penalty_share()
+        tested = int(self.rng.binomial(size, share)) if share else 0
         batch = self.higher_buffer.sample(size - tested, self.rng)
         return mix(batch, self.penalties.sample(tested, self.rng)) if tested else batch
+
+    def penalty_share(self) -> float:
+        """hac: the share of subgoal-testing penalties among all higher-level transitions (what
+        ``higher_batch`` mixes in); 0 for the other algos and before the first missed test."""
+        penalties = len(self.penalties) if self.config.algo == "hac" else 0
+        return penalties / (penalties + len(self.higher_buffer) * self.higher_steps) if penalties else 0.0
 
     def reset_env(self) -> dict:
         """The next training reset: with same-start pairing, each reset seed is used twice in a row
@@ -1121,6 +1129,8 @@ class Trainer:
         self.last_losses = {**self.lower_update(), **self.higher_update()} or self.last_losses
         self.recent["success"].append(float(episode.success))
         self.recent["subgoal_distance"].append(episode.subgoal_distance(self.k))
+        self.recent["tests"].append(episode.tests)
+        self.recent["missed_tests"].append(len(episode.missed_tests))
         return episode
 
     # -- evaluation -------------------------------------------------------------------------------
@@ -1267,7 +1277,18 @@ class Trainer:
             "held_out_pairs": len(self.held_out),
             **self.agreement_columns(),
             **self.selection,
+            **self.test_columns(),
         }
+
+    def test_columns(self) -> dict[str, float]:
+        """hac's subgoal testing in metrics.csv: the share of tested subgoals the primitive missed over
+        the last ``log_every`` episodes, and the penalties' share of the higher level's batches
+        (NaN for the other algos, and the miss share before any test)."""
+        if self.config.algo != "hac":
+            return {"hac_missed_share": float("nan"), "hac_penalty_share": float("nan")}
+        tests = sum(self.recent["tests"])
+        missed = sum(self.recent["missed_tests"]) / tests if tests else float("nan")
+        return {"hac_missed_share": missed, "hac_penalty_share": self.penalty_share()}
 
     def agreement_columns(self) -> dict[str, float]:
         """metrics.csv's view of ``implied_agreement``: the held-out accuracy, its π_U and V parts,
