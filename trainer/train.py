@@ -1277,10 +1277,10 @@ class Trainer:
             "held_out_pairs": len(self.held_out),
             **self.agreement_columns(),
             **self.selection,
-            **self.test_columns(),
+            **self.subgoal_test_columns(),
         }
 
-    def test_columns(self) -> dict[str, float]:
+    def subgoal_test_columns(self) -> dict[str, float]:
         """hac's subgoal testing in metrics.csv: the share of tested subgoals the primitive missed over
         the last ``log_every`` episodes, and the penalties' share of the higher level's batches
         (NaN for the other algos, and the miss share before any test)."""
