@@ -356,3 +356,19 @@ def test_a_terminal_transition_is_not_bootstrapped():
         q["done" if done is not None else "bootstrap"] = losses["q_mean"]
     assert abs(q["done"] + 15.0) < 1.5
     assert q["bootstrap"] < -20.0
+
+
+def test_q_floor_bounds_the_critic_from_below():
+    """``q_floor`` (HAC's Q bound [−H, 0]): transitions whose bootstrapped return falls far below −H
+    hold Q at −H, while the default floor −1/(1−γ) lets the same transitions fall past it."""
+    rng = np.random.default_rng(0)
+    obs, goal, action = (rng.normal(size=(64, n)).astype(np.float32) for n in (4, 2, 2))
+    action, reward = np.tanh(action), np.full(64, -5.0, np.float32)
+    q = {}
+    for floor in (-7.0, None):
+        sac = GoalSAC(4, 2, 2, SACConfig(hidden=32, layers=2, batch_size=64, lr_critic=3e-3, q_floor=floor), seed=0)
+        for _ in range(300):
+            losses = sac.update(Transition(obs, goal, action, reward, obs))
+        q[floor] = losses["q_mean"]
+    assert abs(q[-7.0] + 7.0) < 0.7
+    assert q[None] < -12.0

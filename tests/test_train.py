@@ -432,7 +432,9 @@ def test_hier_relabelled_actions_keep_their_subgoal(tmp_path):
 def test_hac_stores_hindsight_actions_and_penalises_missed_tests(tmp_path):
     """HAC (Levy et al. 2019): each higher-level transition's action is the subgoal the primitive
     reached (hindsight action), and every tested subgoal the primitive missed becomes a penalty
-    transition (s, proposed action, g*) with reward −k and no bootstrap, mixed into SAC's batches."""
+    transition (s, proposed action, g*) with reward −H and no bootstrap, mixed into SAC's batches; −H
+    is the floor of the higher level's Q (HAC bounds it to [−H, 0]), the sparse reward's −1/(1−γ)
+    the floor of the primitive's."""
     trainer = Trainer(tiny("hac", tmp_path, hac_test_share=1.0), Store.for_run(tmp_path))
     episode = trainer.train_episode()
     k, steps = trainer.k, trainer.higher_steps
@@ -448,7 +450,8 @@ def test_hac_stores_hindsight_actions_and_penalises_missed_tests(tmp_path):
     np.testing.assert_array_equal(trainer.penalties.action[: len(missed)], episode.higher_actions[missed])
     np.testing.assert_array_equal(trainer.penalties.goal[: len(missed)], np.repeat(episode.desired_goal[None], len(missed), 0))
     batch = trainer.penalties.sample(4, trainer.rng)
-    assert np.all(batch.reward == -k) and np.all(batch.done == 1)
+    assert np.all(batch.reward == -steps) and np.all(batch.done == 1)
+    assert trainer.higher_sac.config.q_floor == -steps and trainer.lower.config.q_floor is None
     mixed = trainer.higher_batch(512)
     assert len(mixed.reward) == 512 and 0 < mixed.done.sum() < 512  # penalties in proportion to their share
     row = trainer.metrics_row(time.perf_counter(), 0)  # metrics.csv: how often tests miss, the penalties' share

@@ -65,7 +65,8 @@ class TrainConfig:
     reward), hac (Hierarchical Actor-Critic, Levy et al. 2019: hier's two SAC levels with hindsight action
     transitions, the subgoal replaced by the goal the primitive reached, and subgoal testing: with
     probability --hac-test-share a subgoal is chased without exploration noise, and if the primitive
-    misses it the higher level gets a terminal transition with reward −k; no labels), raps (RAPS,
+    misses it the higher level gets a terminal transition with reward −H, H its steps per episode and
+    the floor of its Q, bounded to [−H, 0] as HAC's are; no labels), raps (RAPS,
     Dalal et al. 2021: hier's higher SAC choosing a hand-written primitive and its arguments every k
     steps, trainer.raps: reach on the maze; gripper-reach, open, close on push and pick_and_place; reach,
     grasp, lift, push, pull, rotate, open, close in the kitchen; no SAC primitive, no labels), oracle
@@ -226,7 +227,7 @@ class TrainConfig:
     carry to new pairs leave it where it started (0: off, act with the trained π_U)"""
     hac_test_share: float = 0.3
     """--algo hac: share of subgoals that are tested (chased without the primitive's exploration noise,
-    a miss penalised by −k at the higher level); Levy et al. (2019) use 0.3"""
+    a miss penalised by −H, the floor of the higher level's Q); Levy et al. (2019) use 0.3"""
     holdout_share: float = 0.1
     """share of labelled pairs kept out of DPO to measure π_U's implied-preference accuracy (their
     segments are in no training pair)"""

@@ -292,12 +292,17 @@ class Trainer:
         self.selected_policy: torch.nn.Module | None = None  # --dpo-select-every's acting π_U (``acting_policy``)
         if config.algo in SAC_HIGHER:
             higher_dim = goal_dim if self.primitives is None else self.primitives.action_dim
-            self.higher_sac = GoalSAC(obs_dim, goal_dim, higher_dim, config.lower, seed=config.seed + 1)
+            # hac: Q bounded to [−H, 0] with H the higher level's steps per episode (Levy et al. 2019), so the
+            # subgoal-testing penalty −H below is its floor: with the sparse reward's −1/(1−γ) = −50 as the
+            # floor, a missed test's −H = −7 on push outvalued every longer plan, and π_U learned to miss
+            higher_config = dataclasses.replace(config.lower, q_floor=-float(self.higher_steps)) \
+                if config.algo == "hac" else config.lower
+            self.higher_sac = GoalSAC(obs_dim, goal_dim, higher_dim, higher_config, seed=config.seed + 1)
             # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
             self.higher_buffer = self._buffer(self.higher_steps, higher_dim, dataclasses.replace(config.lower, her_window=0))
-            # hac: the subgoal-testing penalties, −k (the primitive's k steps, HAC's −H) and no bootstrap
+            # hac: the subgoal-testing penalties, −H and no bootstrap
             self.penalties = PenaltyBuffer(max(1, config.lower.buffer_episodes) * self.higher_steps, obs_dim, goal_dim,
-                                           goal_dim, penalty=-float(self.k)) if config.algo == "hac" else None
+                                           goal_dim, penalty=-float(self.higher_steps)) if config.algo == "hac" else None
         else:
             # dpo-flat: one π(a | s, g*) over the primitive's action box instead of π_U over subgoals
             box = (-np.ones(action_dim, np.float32), np.ones(action_dim, np.float32)) if self.acts else None
