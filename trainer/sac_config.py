@@ -58,6 +58,6 @@ class SACConfig:
     """Clamp the critics' targets to the sparse −1/0 reward's return range [−1/(1−γ), 0]; --algo dac
     turns it off (its discriminator's reward has another range)."""
     q_floor: float | None = None
-    """Lower end of the critics' target clamp (target_clip); None: −1/(1−γ). HAC's higher level uses −H (Levy et al. 2019 bound
-    each level's Q to [−H, 0]), so that its subgoal-testing penalty −H is the lowest value a subgoal
-    can have, never a refuge from a longer way to the goal."""
+    """Lower end of the critics' target clamp (target_clip); None: −1/(1−γ). HAC's higher level
+    uses −H (Levy et al. 2019 bound each level's Q to [−H, 0]), so that its subgoal-testing penalty
+    −H is the lowest value a subgoal can have, never a refuge from a longer way to the goal."""
