@@ -276,6 +276,11 @@ def test_value_is_differentiable_wrt_goal_tensor() -> None:
     assert all(p.grad is None for p in [*agent.actor.parameters(), *agent.critic.parameters()])
     assert all(p.requires_grad for p in agent.critic.parameters())  # unfrozen again
     assert agent.value(obs[0], goal[0].detach().numpy()).shape == ()
+    # q at the policy's mean action is V; at other actions it differs
+    goal = goal.detach().numpy()
+    greedy = agent.act(obs, goal, explore=False)
+    np.testing.assert_allclose(agent.q(obs, goal, greedy).numpy(), agent.value(obs, goal).detach().numpy(), atol=1e-5)
+    assert not np.allclose(agent.q(obs, goal, -greedy).numpy(), agent.value(obs, goal).detach().numpy())
 
 
 def test_act_shapes_and_bounds() -> None:

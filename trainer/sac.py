@@ -454,6 +454,11 @@ class GoalSAC:
         action = action.astype(np.float32)
         return action[0] if single else action
 
+    def q(self, obs: TensorLike, goal: TensorLike, action: TensorLike) -> torch.Tensor:
+        """min_i Q_i(s, a, g) of the online critics, shape (B,); for inspection (no gradient)."""
+        with torch.no_grad():
+            return ensemble_min(self.critic, self._inputs(obs, goal), self._tensor(action))
+
     def value(self, obs: TensorLike, goal: TensorLike) -> torch.Tensor:
         """V(s, g) = min_i Q_i(s, tanh(mean(s, g)), g), shape (B,) or () for a single pair.
 
