@@ -60,9 +60,8 @@ def main() -> int:
             return 2
         trainer.load_buffers(args.run_dir / REPLAY)
         rng, sac, buffer = np.random.default_rng(args.seed), trainer.higher_sac, trainer.higher_buffer
-        floor = sac.config.q_floor if sac.config.q_floor is not None else -1 / (1 - sac.config.gamma)
         print(f"{args.run_dir}: {trainer.episodes} episodes, {len(buffer)} in the higher replay, {len(trainer.penalties)} "
-              f"penalties of {trainer.penalties.penalty:g}; this checkout clamps the higher critic's targets to [{floor:g}, 0] "
+              f"penalties of {trainer.penalties.penalty:g}; this checkout clamps the higher critic's targets to [{sac.config.floor:g}, 0] "
               "(runs trained before b434b49 clamped them to [−1/(1−γ), 0])")
         batch = buffer.sample(args.samples, rng)
         print("V(s, g), HER's goals:        ", quantiles(sac.value(batch.obs, batch.goal).detach().numpy()))

@@ -489,7 +489,7 @@ class GoalSAC:
 
         # Critic target: y = r + gamma (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s'),
         # clipped to the return range [-1/(1-gamma), 0] of the sparse -1/0 reward (``target_clip``), or
-        # to [q_floor, 0].
+        # to [q_floor, 0] (``SACConfig.floor``).
         with torch.no_grad():
             next_action, next_log_prob = self._sample(x_next)
             next_q = ensemble_min(self.critic_target, x_next, next_action)
@@ -498,7 +498,7 @@ class GoalSAC:
                 bootstrap = bootstrap * (1.0 - self._tensor(batch.done))
             target = reward + bootstrap
             if c.target_clip:
-                target = target.clamp(-1.0 / (1.0 - c.gamma) if c.q_floor is None else c.q_floor, 0.0)
+                target = target.clamp(c.floor, 0.0)
         q = self.critic(x, action).squeeze(-1)
         critic_loss = 0.5 * (q - target).square().mean(dim=1).sum()  # sum of both critics' MSE / 2, as SB3
         self.critic_optimizer.zero_grad(set_to_none=True)

@@ -61,3 +61,8 @@ class SACConfig:
     """Lower end of the critics' target clamp (target_clip); None: −1/(1−γ). HAC's higher level
     uses −H (Levy et al. 2019 bound each level's Q to [−H, 0]), so that its subgoal-testing penalty
     −H is the lowest value a subgoal can have, never a refuge from a longer way to the goal."""
+
+    @property
+    def floor(self) -> float:
+        """The lowest critic target when ``target_clip``: ``q_floor``, or −1/(1−γ)."""
+        return -1.0 / (1.0 - self.gamma) if self.q_floor is None else self.q_floor

@@ -300,9 +300,9 @@ class Trainer:
             self.higher_sac = GoalSAC(obs_dim, goal_dim, higher_dim, higher_config, seed=config.seed + 1)
             # the higher level's own hindsight goals come from the whole episode (its horizon is H steps)
             self.higher_buffer = self._buffer(self.higher_steps, higher_dim, dataclasses.replace(config.lower, her_window=0))
-            # hac: the subgoal-testing penalties, −H and no bootstrap
+            # hac: the subgoal-testing penalties, −H (the floor) and no bootstrap
             self.penalties = PenaltyBuffer(max(1, config.lower.buffer_episodes) * self.higher_steps, obs_dim, goal_dim,
-                                           goal_dim, penalty=-float(self.higher_steps)) if config.algo == "hac" else None
+                                           goal_dim, penalty=higher_config.floor) if config.algo == "hac" else None
         else:
             # dpo-flat: one π(a | s, g*) over the primitive's action box instead of π_U over subgoals
             box = (-np.ones(action_dim, np.float32), np.ones(action_dim, np.float32)) if self.acts else None
