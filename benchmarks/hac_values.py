@@ -9,7 +9,10 @@ the run's own data:
 - V(s, g) = Q(s, π(s, g), g) on higher-level transitions, with HER's goals and with g* only;
 - Q(s, a, g*) of the stored hindsight actions (subgoals the primitive reached);
 - Q(s, a, g*) of the penalised (missed) subgoals, and the share of those states where the
-  policy's own choice is rated below the missed subgoal.
+  policy's own choice is rated below the missed subgoal;
+- alpha log pi(a | s, g*) of the policy's sampled subgoals: the entropy term each soft target
+  subtracts per higher-level step (``GoalSAC.update``). A plan of n higher-level steps is worth
+  about -n (1 + alpha log pi), so a large term drags every value toward the floor -H.
 
 When missed subgoals are rated above reached ones, the penalty is a refuge, not a floor.
 
@@ -78,6 +81,11 @@ def main() -> int:
             value = sac.value(missed.obs, missed.goal).detach().numpy()
             print("Q(s, missed subgoal, g*):    ", quantiles(q_missed))
             print(f"states where π_U's own subgoal is rated below the missed one: {(value < q_missed).mean():.3f}")
+        _, log_prob = sac.sample(batch.obs, batch.goal)
+        entropy_term = sac.config.alpha * log_prob.numpy()
+        print(f"α log π(a|s, g*), α = {sac.config.alpha:g}:", quantiles(entropy_term))
+        print(f"so a value at the floor {sac.config.floor:g} is a plan of about "
+              f"{-sac.config.floor / (1.0 + np.median(entropy_term)):.1f} higher-level steps (median term)")
     finally:
         trainer.store.close()
     return 0

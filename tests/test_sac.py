@@ -283,6 +283,29 @@ def test_value_is_differentiable_wrt_goal_tensor() -> None:
     assert not np.allclose(agent.q(obs, goal, -greedy).numpy(), agent.value(obs, goal).detach().numpy())
 
 
+def test_sample_log_prob_is_the_tanh_gaussian_density() -> None:
+    """GoalSAC.sample's log pi(a | s, g) equals torch.distributions' tanh-transformed Gaussian at a."""
+    agent, _ = small_agent()
+    rng = np.random.default_rng(3)
+    obs, goal = rng.normal(size=(64, 6)), rng.normal(size=(64, 3))
+    action, log_prob = agent.sample(obs, goal)
+    assert action.shape == (64, 4) and log_prob.shape == (64,) and not log_prob.requires_grad
+    with torch.no_grad():
+        mean, log_std = agent._policy(agent._inputs(obs, goal))
+    dist = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean.double(), log_std.exp().double()), [torch.distributions.TanhTransform()])
+    reference = dist.log_prob(action.double().clamp(-1 + 1e-6, 1 - 1e-6)).sum(-1)
+    np.testing.assert_allclose(log_prob.numpy(), reference.numpy(), atol=2e-3)
+    # a narrower policy has a higher density: shifting log-std down by 1 raises log pi by about action_dim
+    with torch.no_grad():
+        agent.actor.weights[-1][0, :, 4:] *= 0.0  # log-std head: weights 0, so log-std = its bias
+        agent.actor.biases[-1][0, 0, 4:] = -1.0
+        wide = agent.sample(obs, goal)[1]
+        agent.actor.biases[-1][0, 0, 4:] = -2.0
+        narrow = agent.sample(obs, goal)[1]
+    assert narrow.mean() - wide.mean() > 3.0
+
+
 def test_act_shapes_and_bounds() -> None:
     agent, _ = small_agent()
     rng = np.random.default_rng(2)

@@ -454,6 +454,12 @@ class GoalSAC:
         action = action.astype(np.float32)
         return action[0] if single else action
 
+    def sample(self, obs: TensorLike, goal: TensorLike) -> tuple[torch.Tensor, torch.Tensor]:
+        """a ~ pi(. | s, g) and log pi(a | s, g), shapes (B, action_dim) and (B,); for inspection
+        (no gradient). alpha * log pi is the entropy term each soft target subtracts (``update``)."""
+        with torch.no_grad():
+            return self._sample(self._inputs(obs, goal))
+
     def q(self, obs: TensorLike, goal: TensorLike, action: TensorLike) -> torch.Tensor:
         """min_i Q_i(s, a, g) of the online critics, shape (B,); for inspection (no gradient)."""
         with torch.no_grad():
