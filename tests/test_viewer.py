@@ -315,6 +315,38 @@ def test_live_rollout_puts_goal_subgoals_path_and_distances_in_the_scene(trained
     np.testing.assert_array_equal(drawn, episode.context.astype(bool))
 
 
+@pytest.mark.parametrize("algo", ["hac", "raps", "dac"])
+def test_the_baselines_rollouts_show_their_own_subgoals(algo, tmp_path):
+    """Issue 13's baselines in the view: a live HAC, RAPS or DAC episode puts its goal and each of its
+    own subgoals (HAC's higher SAC's point, RAPS's reach target, DAC's clipped g*) in the scene."""
+    config = TrainConfig(
+        run_dir=str(tmp_path / algo), algo=algo, steps=225, teacher="none", segment_length=5,
+        lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10), higher_hidden=32, higher_layers=1,
+        higher_batch_size=8, torch_threads=1, eval_every=0, log_every=1)
+    live, episodes = queue.Queue(maxsize=4), []
+
+    def on_episode(trainer, episode):
+        episodes.append(episode)
+        RolloutPublisher(live, min_interval=0.0)(trainer, episode)
+
+    train(config, progress=False, on_episode=on_episode)
+    view = ResearchView("maze", port=0, run_dir=tmp_path / algo)
+    try:
+        view.playing = False
+        view.attach(live)
+        wait_until(lambda: view.shown is not None, what=f"the {algo} episode in the view")
+        episode = episodes[-1]
+        nodes = view.server.scene._handle_from_node_name
+        np.testing.assert_allclose(nodes["/live/goal"].position, episode.desired_goal, atol=1e-6)
+        assert len(episode.subgoals) == 15
+        for i, subgoal in enumerate(episode.subgoals):
+            np.testing.assert_allclose(nodes[f"/live/subgoals/{i}"].position, subgoal, atol=1e-6)
+        spread = np.ptp(np.asarray(episode.subgoals), axis=0).max()
+        assert (spread < 1e-6) == (algo == "dac")  # DAC has no higher level: g* at every step
+    finally:
+        view.stop()
+
+
 def test_figures_and_curves_come_from_the_run_folder(trained, view):
     view.refresh_figures()
     assert "env steps **675**" in view.figures.content and "episodes **3**" in view.figures.content
