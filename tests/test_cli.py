@@ -312,7 +312,8 @@ BRANCH_KEYS = ("pairing", "branch_against", "branch_near", "branch_candidates", 
     ("maze", "dipper-feasible", {}, RECIPE),
     ("maze", "dipper-no-v", {}, RECIPE),
     ("maze", "hier", {}, PLAIN),  # HIER's π_U is SAC's: the plan π_U and branch pairs are DIPPER's
-    ("maze", "dipper-reparam", {}, PLAIN),  # its feasibility gradient needs a reparameterised draw
+    ("maze", "dipper-reparam", {}, PLAIN),  # the MLP π_U its earlier measurements ran with, unless asked:
+    ("maze", "dipper-reparam", {"higher_arch": "plan"}, RECIPE),
     ("maze", "dpo-flat", {}, PLAIN),  # it proposes no subgoals
     ("push", "dipper-feasible", {}, {**PLAIN, "grasped_start": 0.0}),
     # pick-and-place: half the training resets start with the block held, for every algo (HER's setting)

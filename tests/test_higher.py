@@ -201,7 +201,7 @@ def test_maze_policy_trains_from_labels_and_starts_at_the_goal(tmp_path, arch, p
         TrainConfig(env="push", higher_arch=arch).validate()
 
 
-def test_plan_policy_kl_is_the_cells_categorical_kl_and_reparam_is_refused():
+def test_plan_policy_kl_is_the_cells_categorical_kl():
     import copy
 
     from trainer.config import ConfigError, TrainConfig
@@ -226,8 +226,66 @@ def test_plan_policy_kl_is_the_cells_categorical_kl_and_reparam_is_refused():
     assert expected > 0.1
     assert float(policy.kl(other, inputs).detach()[0]) == pytest.approx(expected, rel=1e-5)
     env.close()
-    with pytest.raises(ConfigError, match="dipper-reparam"):
-        TrainConfig(env="maze", higher_arch="plan", algo="dipper-reparam").validate()
+
+
+def test_plan_feasibility_term_is_the_exact_expectation_and_moves_pi_u_to_reachable_cells(tmp_path):
+    """``dipper-reparam --higher-arch plan``: E_{π_U} V_L^k is Σ_c π_U(c|s) V_L^k(s, c) over the cells
+    π_U may propose; with a V that falls with the distance to the gripper (the toy of
+    ``test_losses.fit_toy``: far subgoals are hard to reach), descending eq. 10's −λ E V alone raises
+    it, moving π_U from the far goal to nearer cells; in the trainer a DPO step takes the term."""
+    from db import Store
+    from trainer.config import TrainConfig, task_defaults
+    from trainer.higher import WALL_LOGIT, MazePlanner
+    from trainer.losses import feasibility_loss
+    from trainer.sac import SACConfig
+    from trainer.tasks import TASKS
+    from trainer.train import Trainer
+
+    env = TASKS["maze"].make()
+    maze = env.unwrapped
+    raws = []
+    for seed in range(4):
+        obs, _ = env.reset(seed=seed)
+        raws.append(np.concatenate([obs["observation"], obs["desired_goal"]]))
+    env.close()
+    raw = torch.as_tensor(np.stack(raws), dtype=torch.float32)
+    inputs, obs = torch.cat([raw, raw], -1), raw[:, :-3]
+    torch.manual_seed(0)
+    policy = SubgoalPolicy(raw.shape[-1], maze.subgoal_low, maze.subgoal_high, hidden=16, layers=1, init_log_std=-3.0,
+                           planner=MazePlanner(maze.maze.shape, maze.grid_origin, maze.cell_size, state_dim=3))
+
+    def value(o: torch.Tensor, g: torch.Tensor) -> torch.Tensor:  # −50 per metre from the gripper
+        return -50 * (g[:, :2] - o[:, :2]).norm(dim=-1)
+
+    def by_hand() -> torch.Tensor:
+        log_p, points, _ = policy._cells(inputs)
+        sums = []
+        for i in range(len(raws)):
+            cells = log_p[i] > WALL_LOGIT / 2
+            sums.append((log_p[i, cells].exp() * value(obs[i].expand(int(cells.sum()), -1), points[i, cells])).sum())
+        return torch.stack(sums).detach()
+
+    before = by_hand()
+    torch.testing.assert_close(policy.expected_value(inputs, obs, value).detach(), before)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=0.01)
+    for _ in range(100):
+        optimizer.zero_grad()
+        feasibility_loss(policy.expected_value(inputs, obs, value), lam=0.05).backward()
+        optimizer.step()
+    after = by_hand()
+    assert torch.all(after > before + 5.0), (before, after)  # metres nearer, on every state
+    assert policy.planner.goal_bonus.item() < 3.0  # the goal (far, at the start) lost its head start
+
+    config = task_defaults("maze", "dipper-reparam", {"higher_arch": "plan"}, TrainConfig(
+        run_dir=str(tmp_path), holdout_share=0.0, torch_threads=1, higher_hidden=16, higher_layers=1,
+        higher_batch_size=8, feedback_every=1, lower=SACConfig(hidden=32, layers=1, batch_size=32, buffer_episodes=10)))
+    assert (config.higher_arch, config.pairing, config.higher_plan_reach) == ("plan", "branch", 3)
+    config.validate()
+    trainer = Trainer(config, Store.for_run(tmp_path))
+    for _ in range(3):
+        trainer.train_episode()
+    assert trainer.dpo_updates > 0 and trainer.last_dpo["feasibility_grad_norm"] > 0
+    trainer.store.close()
 
 
 def test_plan_straight_line_feature_tells_the_open_from_behind_a_wall():

@@ -315,9 +315,6 @@ class TrainConfig:
         if self.higher_plan_straight and self.higher_arch != "plan":
             raise ConfigError("--higher-plan-straight is a feature of --higher-arch plan's cell network; add "
                               "--higher-arch plan (maze) or drop it")
-        if self.higher_arch == "plan" and self.algo == "dipper-reparam":
-            raise ConfigError("--higher-arch plan draws its cell without reparameterisation, so dipper-reparam's "
-                              "feasibility gradient cannot reach it; use --algo dipper-feasible (or another) with plan")
         if self.pairing == "branch" and self.segment_length not in (0, 1):
             raise ConfigError(f"--pairing branch compares one-step segments; drop --segment-length "
                               f"{self.segment_length} (or pass 1), or use --pairing same-start")
@@ -385,7 +382,7 @@ class TrainConfig:
 
 
 MAZE_PLAN = {"higher_arch": "plan", "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
-"""The maze's π_U by default (label learners but dipper-reparam): a categorical over the free cells within
+"""The maze's π_U by default (label learners but dipper-reparam, which asks with --higher-arch plan): a categorical over the free cells within
 3 maze steps of the gripper or the goal (``trainer.higher.MazePlanner``), its mode the goal at the start,
 8 DPO steps an episode while labels last. Measured (benchmarks/LEARNER.md, ninth round): 0.78 success over 3 seeds in
 45 minutes against HIER's 0.33."""
@@ -415,8 +412,9 @@ KITCHEN_NARROW = {"higher_init_log_std": -3.0}
 g* and the primitive's training episodes look like the evaluation's (−1 asks for points all over the
 4-D box, most of which the arm cannot reach from where it is)."""
 PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ("dipper-reparam", *ACTION_LEARNERS))
-"""The algos the maze's plan π_U serves (dipper-reparam's feasibility gradient needs a reparameterised
-draw; dpo-flat proposes no subgoals)."""
+"""The algos the maze's plan π_U serves by default (dpo-flat proposes no subgoals; dipper-reparam keeps
+the MLP π_U its measurements before the plan were made with, and gets the plan and its recipe with an
+explicit ``--higher-arch plan``, its feasibility term then exact over the cells)."""
 
 
 TASK_SWITCHES = ("higher_arch", "pairing", "segment_length")
@@ -460,7 +458,8 @@ def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
     if env == "kitchen":
         narrow = KITCHEN_NARROW if algo in LABEL_LEARNERS and algo not in ACTION_LEARNERS else {}
         return dataclasses.replace(config, **KITCHEN_RECIPE, **narrow)
-    if env != "maze" or algo not in PLAN_LEARNERS or given.get("higher_arch", "plan") != "plan":
+    plan = given.get("higher_arch", "plan" if algo in PLAN_LEARNERS else "mlp") == "plan"
+    if env != "maze" or algo not in LABEL_LEARNERS or algo in ACTION_LEARNERS or not plan:
         return config
     changes = dict(MAZE_PLAN)
     if given.get("pairing", "branch") == "branch" and given.get("segment_length", 0) in (0, 1):

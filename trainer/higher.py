@@ -325,6 +325,27 @@ class SubgoalPolicy(nn.Module):
         u = mean if deterministic else mean + (log_std + widen).exp() * torch.randn_like(mean)
         return self._squash(u)
 
+    def expected_value(self, inputs: torch.Tensor, obs: torch.Tensor,
+                       value: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+                       anchor: torch.Tensor | None = None) -> torch.Tensor:
+        """E_{g̃ ~ π_U(·|s)} V_L^k(s, g̃) per input row (``dipper-reparam``'s feasibility term, eq. 10),
+        differentiable w.r.t. π_U; ``obs`` (rows, obs_dim) the primitive's observation of each row.
+
+        The MLP π_U: one reparameterised draw g̃, the gradient through V_L^k's goal input. With a
+        planner: the exact expectation Σ_c π_U(c|s) V_L^k(s, c) over the cells π_U may propose, V_L^k
+        a constant per cell (no gradient reaches the primitive): its gradient moves probability to the
+        cells the primitive expects to reach, without the variance of a score-function estimate."""
+        if self.planner is None:
+            resampled = self.sample(inputs, anchor)
+            return value(obs, resampled.reshape(-1, resampled.shape[-1])).reshape(inputs.shape[:-1])
+        log_p, points, _ = self._cells(inputs)
+        log_p, points = log_p.reshape(-1, log_p.shape[-1]), points.reshape(-1, *points.shape[-2:])
+        row, cell = (log_p > WALL_LOGIT / 2).nonzero(as_tuple=True)
+        cell_values = torch.zeros_like(log_p)
+        with torch.no_grad():
+            cell_values[row, cell] = value(obs[row], points[row, cell]).float()
+        return (log_p.exp() * cell_values).sum(-1).reshape(inputs.shape[:-1])
+
     def kl(self, other: "SubgoalPolicy", inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """KL(π_U ‖ other) per input row (``--dpo-kl``'s anchor term): Gaussian; with a planner, the
         cells' categorical KL."""
@@ -332,7 +353,6 @@ class SubgoalPolicy(nn.Module):
             return gaussian_kl(*self.gaussian(inputs, anchor), *other.gaussian(inputs, anchor))
         log_p, other_log_p = self._cells(inputs)[0], other._cells(inputs)[0]
         return (log_p.exp() * (log_p - other_log_p)).sum(-1)
-
 
     def kl_to_uniform(self, inputs: torch.Tensor, anchor: torch.Tensor | None = None) -> torch.Tensor:
         """KL(π ‖ uniform on the box) per input row, one reparameterised draw: dpo-flat's regulariser,

@@ -70,6 +70,10 @@ V_L^k(s, mean subgoal of π_U) and the share of strict labels; the last step's g
 AGREEMENT_COLUMNS = ("held_out_accuracy", "held_out_accuracy_policy", "held_out_accuracy_value", "train_accuracy_fitted")
 """``Trainer.agreement_columns``: which side of strict labels eq. 15's logit picks, in metrics.csv."""
 ORACLE_CELLS = 3
+PLAN_FEASIBILITY_STATES = 32
+"""States of a DPO batch (64 pairs: 128 on the maze) dipper-reparam's exact feasibility term is taken
+over with the plan π_U: every state costs V_L^k of its ~100 cells, 0.11 s a DPO step for all 128 on
+this 2-core VM against 0.014 s without the term (measured); an unbiased estimate of the batch mean."""
 """``--algo oracle``: its subgoal is the cell this many BFS steps ahead on a shortest path to the goal."""
 LABEL_POLL_SECONDS = 0.5
 """Between episodes too, the trainer reads new labels at most this often (``Trainer.poll_labels``)."""
@@ -939,16 +943,20 @@ class Trainer:
         return self.implied_agreement(self.held_out)["both"]
 
     def dpo_step(self) -> dict[str, float]:
-        """One gradient step of eq. 15 (+ the reparameterised feasibility term for ``dipper-reparam``,
+        """One gradient step of eq. 15 (+ the feasibility term −λ E_{π_U} V_L^k for ``dipper-reparam``,
         + α_KL · KL(π_U ‖ π_anchor) with ``--dpo-kl``), with the figures a researcher watches."""
         f = self.dpo_forward(self.preferences.sample(self.config.higher_batch_size, self.rng))
         eps = self.config.label_smoothing  # conservative DPO: 1 → 1 − ε, 0 → ε, 0.5 stays
         preference = eps + (1 - 2 * eps) * f["preference"]
         terms = {"dpo": self.eq15_loss(f, preference)}
         _, log_std = self.policy.gaussian(f["inputs"], f["anchor"])
-        if self.config.algo == "dipper-reparam":
-            resampled = self.policy.sample(f["inputs"], f["anchor"]).reshape(-1, self.subgoal_low.shape[0])
-            terms["feasibility"] = feasibility_loss(self.lower.value(f["flat_obs"], resampled), self.lam)
+        if self.config.algo == "dipper-reparam":  # eq. 10's λ E_{π_U} V_L^k (a draw; the plan π_U: exact)
+            inputs, obs = f["inputs"], f["flat_obs"]
+            if self.policy.planner is not None:  # V_L^k of every cell of a state costs ~100 critic rows:
+                rows = self.rng.choice(len(obs), min(PLAN_FEASIBILITY_STATES, len(obs)), replace=False)
+                inputs, obs = inputs.reshape(len(obs), -1)[rows], obs[rows]  # the mean over a subsample
+            expected = self.policy.expected_value(inputs, obs, self.lower.value, f["anchor"])
+            terms["feasibility"] = feasibility_loss(expected, self.lam)
         if self.anchor_policy is not None:  # the anchor's parameters take no gradient
             terms["kl"] = self.config.dpo_kl * self.policy.kl(self.anchor_policy, f["inputs"], f["anchor"]).mean()
         elif self.acts and self.config.dpo_kl > 0:  # dpo-flat: eq. 5's KL to the uniform reference, −H(π) + const
