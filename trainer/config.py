@@ -382,9 +382,9 @@ class TrainConfig:
 
 
 MAZE_PLAN = {"higher_arch": "plan", "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
-"""The maze's π_U by default (label learners but dipper-reparam, which asks with --higher-arch plan): a categorical over the free cells within
-3 maze steps of the gripper or the goal (``trainer.higher.MazePlanner``), its mode the goal at the start,
-8 DPO steps an episode while labels last. Measured (benchmarks/LEARNER.md, ninth round): 0.78 success over 3 seeds in
+"""The maze's π_U by default (label learners but dipper-reparam, which asks with --higher-arch plan): a
+categorical over the free cells within 3 maze steps of the gripper or the goal (``trainer.higher.MazePlanner``),
+its mode the goal at the start, 8 DPO steps an episode while labels last. Measured (benchmarks/LEARNER.md, ninth round): 0.78 success over 3 seeds in
 45 minutes against HIER's 0.33."""
 MAZE_BRANCH = {"pairing": "branch", "branch_against": "mode", "branch_near": 3, "branch_candidates": 2,
                "branches_per_episode": 1, "query_ratio": 3, "query_selection": "uncertain"}

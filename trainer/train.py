@@ -70,11 +70,11 @@ V_L^k(s, mean subgoal of π_U) and the share of strict labels; the last step's g
 AGREEMENT_COLUMNS = ("held_out_accuracy", "held_out_accuracy_policy", "held_out_accuracy_value", "train_accuracy_fitted")
 """``Trainer.agreement_columns``: which side of strict labels eq. 15's logit picks, in metrics.csv."""
 ORACLE_CELLS = 3
+"""``--algo oracle``: its subgoal is the cell this many BFS steps ahead on a shortest path to the goal."""
 PLAN_FEASIBILITY_STATES = 32
 """States of a DPO batch (64 pairs: 128 on the maze) dipper-reparam's exact feasibility term is taken
 over with the plan π_U: every state costs V_L^k of its ~100 cells, 0.11 s a DPO step for all 128 on
 this 2-core VM against 0.014 s without the term (measured); an unbiased estimate of the batch mean."""
-"""``--algo oracle``: its subgoal is the cell this many BFS steps ahead on a shortest path to the goal."""
 LABEL_POLL_SECONDS = 0.5
 """Between episodes too, the trainer reads new labels at most this often (``Trainer.poll_labels``)."""
 
