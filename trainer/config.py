@@ -59,8 +59,8 @@ class TrainConfig:
     """higher-level learner: dipper (eq. 15 as written, +λΔV), dipper-feasible (the sign eq. 9's
     π_ref ∝ exp(m V_L) implies, −λΔV), dipper-reparam (eq. 15 + eq. 10's −λ E_{π_U} V_L^k: a
     reparameterised draw, exact over the plan's cells), dipper-no-v (λ = 0), dipper-random
-    (dipper-feasible with eq. 9's π_ref ∝ exp(m V) built on a fixed random value function V_rand in place of the primitive's V_L^k: a never-trained network
-    of the lower critic's width and depth on (s, g), drawn from --seed, squashed into V_L^k's range
+    (dipper-feasible with eq. 9's π_ref ∝ exp(m V) built on a fixed random value function V_rand
+    in place of the primitive's V_L^k: a never-trained network of the lower critic's width and depth on (s, g), drawn from --seed, squashed into V_L^k's range
     [−1/(1−γ), 0] as −σ(raw)/(1−γ), saved in the checkpoint; Fig. 5's random reference), hier (SAC on the environment
     reward), hac (Hierarchical Actor-Critic, Levy et al. 2019: hier's two SAC levels with hindsight action
     transitions, the subgoal replaced by the goal the primitive reached, and subgoal testing: with
