@@ -204,7 +204,6 @@ def test_maze_policy_trains_from_labels_and_starts_at_the_goal(tmp_path, arch, p
 def test_plan_policy_kl_is_the_cells_categorical_kl():
     import copy
 
-    from trainer.config import ConfigError, TrainConfig
     from trainer.higher import MazePlanner
     from trainer.tasks import TASKS
 
