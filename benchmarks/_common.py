@@ -9,10 +9,11 @@ import numpy as np
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
-    """Write ``rows`` (dicts with the same keys) to ``path``, making its folder."""
+    """Write ``rows`` to ``path``, making its folder; a column some rows lack (cells merged from records
+    written before it) is left empty in theirs."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(handle, fieldnames=list(dict.fromkeys(key for row in rows for key in row)))
         writer.writeheader()
         writer.writerows(rows)
     print(f"wrote {path}")

@@ -13,6 +13,11 @@ and a Markdown table to paste into the README.
     python benchmarks/learner.py --env maze --minutes 10 --seeds 0 1 2 -- --lower.hidden 256 ...
     python benchmarks/learner.py --env maze --minutes 1 --seeds 0 --variants dipper   # a smoke run
     python benchmarks/learner.py --variants goal-only goal-only@--n-batches=60      # a variant plus flags
+    python benchmarks/learner.py --collect benchmarks/results/r38a benchmarks/results/r38b --rescore \
+        --final-eval-episodes 500 --out benchmarks/results/r38-500   # the same checkpoints on 500 seeds
+
+With two variants or more, the summary also gives each one's paired difference from the first on the
+seeds both have (mean, bootstrap and t intervals, per seed), the comparison a side-by-side run makes.
 
 A variant is a name and the `dipper train` flags that make it (``VARIANTS``); ``before`` is the
 trainer's configuration before issue 9 (dipper-reparam, random pairs from different resets, no DPO
@@ -122,6 +127,11 @@ def main() -> None:
     parser.add_argument("--collect", nargs="+", type=Path, metavar="DIR",
                         help="train nothing: summarise and plot into --out the cells already scored in these "
                              "earlier --out folders (their ENV.csv and run folders), e.g. one sweep run in two parts")
+    parser.add_argument("--rescore", action="store_true",
+                        help="with --collect: score each collected cell's last checkpoint again, --jobs at once, on "
+                             "--final-eval-episodes held-out seeds from --eval-seed (the first ones are those of the "
+                             "earlier score), e.g. 500 to cut a 100-seed score's evaluation noise (±0.04 near 0.8); "
+                             "needs the run folders (checkpoint.pt), which a record under benchmarks/records/ lacks")
     parser.add_argument("--record", type=Path, metavar="DIR",
                         help="also write into DIR what --collect reads (ENV.csv, each cell's metrics.csv and "
                              "config.json) with the summary, the plot and how it was run (record.json): tens of kB "
@@ -129,9 +139,13 @@ def main() -> None:
                              "machines whose run folders are gone, can be merged later with --collect")
     parser.add_argument("extra", nargs="*", help="more `dipper train` flags for every cell, after --")
     args = parser.parse_args()
+    if args.rescore and not args.collect:
+        parser.error("--rescore scores the cells of --collect folders again; pass --collect DIR ... with it")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.collect:
         results = collect(args.collect, args.env)
+        if args.rescore:
+            results = rescore(results, args)
         args.variants = list(dict.fromkeys(r["variant"] for r in results))
         report(results, args)
         if args.record:
@@ -194,7 +208,10 @@ def score_cell(run_dir: Path, args: argparse.Namespace, wall: float, peak: float
     checkpoint's with the task's goal as every subgoal (`dipper eval --subgoals goal`: its primitive
     alone; nan for an algo without a SAC primitive), on the same seeds."""
     score = score_run(run_dir, args.final_eval_episodes, args.eval_seed, wall, peak)
-    if score is None or not args.goal_eval:
+    if score is None:
+        return score
+    score["final_eval_episodes"] = args.final_eval_episodes
+    if not args.goal_eval:
         return score
     score["goal_success_rate"] = float("nan")  # every cell has the column, measured or not
     if json.loads((run_dir / "config.json").read_text()).get("algo") not in NO_SAC_PRIMITIVE:
@@ -213,12 +230,35 @@ def collect(folders: list[Path], env: str) -> list[dict]:
             raise SystemExit(f"{table} does not exist; pass --out folders of finished runs of this script (and --env)")
         with table.open() as handle:
             for row in csv.DictReader(handle):
-                cell = {k: (v if k in ("env", "variant") else float(v)) for k, v in row.items()}
+                cell = {k: (v if k in ("env", "variant") else float(v or "nan")) for k, v in row.items()}
                 cell["seed"] = int(cell["seed"])
                 cell["run_dir"] = folder / cell_name(env, cell["variant"], cell["seed"])
                 cell["curve"] = read_curve(cell["run_dir"])
                 results.append(cell)
     return results
+
+
+def rescore(results: list[dict], args: argparse.Namespace) -> list[dict]:
+    """``--rescore``: the collected cells with their final scores measured again on the checkpoints in
+    their run folders (``score_cell``, ``--jobs`` at once); wall time, peak memory and curve as
+    collected. Without ``--goal-eval`` the g* score is dropped (nan) rather than left on other seeds."""
+    missing = [str(r["run_dir"]) for r in results if not (r["run_dir"] / "checkpoint.pt").exists()]
+    if missing:
+        raise SystemExit(f"--rescore needs each cell's checkpoint; there is none in {', '.join(missing)}. A record "
+                         "under benchmarks/records/ keeps only metrics.csv and config.json: pass the --out folders "
+                         "the cells trained in")
+    print(f"rescoring {len(results)} cells on {args.final_eval_episodes} held-out seeds, {args.jobs} at once", flush=True)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        scores = list(pool.map(lambda r: score_cell(r["run_dir"], args, r["wall_time_min"] * 60, r["peak_rss_gb"]),
+                               results))
+    rescored = []
+    for result, score in zip(results, scores):
+        if score is None:
+            raise SystemExit(f"{result['run_dir']}: `dipper eval` failed (its error is above); nothing was written")
+        score.pop("curve")  # the training curve, as collected
+        rescored.append({**result, "goal_success_rate": float("nan"), **score})
+        print(json.dumps(table_row(rescored[-1])), flush=True)
+    return rescored
 
 
 def learns_from_labels(result: dict) -> bool:
@@ -289,7 +329,7 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
     else:
         budget = f"{args.minutes:g} min per cell, {args.jobs} cells at once"
     lines = [f"{args.env}, {budget}, ≤ {args.label_budget} labels, "
-             f"last checkpoint on {args.final_eval_episodes} held-out seeds; flags for all: "
+             f"last checkpoint on {eval_episodes_text(results, args)} held-out seeds; flags for all: "
              f"`{' '.join(args.extra) or '(defaults)'}`", "",
              "| variant | seeds | success mean | 95 % bootstrap CI | per seed | env steps (mean) | labels (mean) | "
              f"labels to {LABEL_TARGET:g} (per seed) | subgoal distance (m) | g* as every subgoal (mean; per seed) |",
@@ -315,7 +355,43 @@ def summarise(results: list[dict], args: argparse.Namespace) -> str:
             parts = [f"{kind[len('by_goal_'):]} {np.mean([r.get(kind, np.nan) for r in rows]):.3f} "
                      f"({', '.join(f'{r.get(kind, np.nan):.2f}' for r in rows)})" for kind in kinds]
             lines.append(f"- {variant}: {'; '.join(parts)}")
+    lines += paired_lines(results, args.variants, rng)
     return "\n".join(lines) + "\n"
+
+
+def eval_episodes_text(results: list[dict], args: argparse.Namespace) -> str:
+    """How many held-out seeds the final scores used: the cells' own count (``final_eval_episodes``;
+    records from before the column have none: this command's ``--final-eval-episodes``)."""
+    counts = sorted({int(r["final_eval_episodes"]) for r in results if r.get("final_eval_episodes", np.nan) > 0})
+    return " / ".join(f"{n:,}" for n in counts) if counts else f"{args.final_eval_episodes:,}"
+
+
+def paired_lines(results: list[dict], variants: list[str], rng: np.random.Generator) -> list[str]:
+    """Each variant after the first against the first, on the seeds both have: the per-seed
+    difference of the final scores, its mean with a 95 % bootstrap interval (resampling the seeds)
+    and a t interval (the bootstrap's is too narrow at a few seeds), and on how many seeds the first
+    is ahead. Two cells of a seed share its training seed and held-out seeds, so their difference
+    is far less noisy than the two means' intervals suggest."""
+    from scipy import stats
+
+    scores = {(r["variant"], r["seed"]): r["eval_success_rate"] for r in results}
+    first, lines = variants[0], []
+    for other in variants[1:]:
+        seeds = sorted(seed for variant, seed in scores if variant == first and (other, seed) in scores)
+        if not seeds:
+            continue
+        diff = np.array([scores[first, seed] - scores[other, seed] for seed in seeds])
+        low, high = bootstrap_interval(diff, rng)
+        if len(diff) > 1:
+            half = stats.t.ppf(0.975, len(diff) - 1) * diff.std(ddof=1) / np.sqrt(len(diff))
+            t_text = f"t [{diff.mean() - half:+.3f}, {diff.mean() + half:+.3f}], sd {diff.std(ddof=1):.3f}"
+        else:
+            t_text = "t interval needs 2 seeds"
+        lines.append(f"- {first} − {other}, paired on seeds {', '.join(map(str, seeds))}: **{diff.mean():+.3f}**, "
+                     f"95 % bootstrap [{low:+.3f}, {high:+.3f}], {t_text}; per seed "
+                     f"{', '.join(f'{d:+.3f}' for d in diff)}; ahead on {int((diff > 0).sum())} of {len(diff)}, "
+                     f"behind on {int((diff < 0).sum())}")
+    return ["", f"Paired differences of the final score against {first} (same seed, same held-out seeds):", "", *lines] if lines else []
 
 
 def goal_column(rows: list[dict]) -> str:

@@ -305,3 +305,52 @@ def test_learner_collect_merges_records_and_says_which_labels_nothing_learnt_fro
     assert rows["hac"][6] == rows["raps"][6] == rows["hier"][6] == "1,000 answered, none used"
     assert rows["dac"][6] == "0"  # no pair of dac's is put to the teacher
     assert (tmp_path / "maze.png").stat().st_size > 10_000
+
+
+def test_learner_rescore_measures_the_same_checkpoints_again_on_more_held_out_seeds(tmp_path):
+    """benchmarks/learner.py --collect --rescore: two cells trained (real `dipper train`, 400 maze env
+    steps each) and scored on 2 held-out seeds are scored again on 6 from their checkpoints, each the
+    same as `dipper eval` on those seeds gives; the rows say how many seeds; the paired line is the
+    difference of the two cells' scores; a record (no checkpoint) or --rescore alone is refused with
+    nothing written."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+
+    def learner(*flags: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "benchmarks/learner.py", "--env", "maze", "--no-goal-eval", *flags],
+                              cwd=root, capture_output=True, text=True, timeout=600)
+
+    def rows(folder: Path) -> dict[str, dict]:
+        with (folder / "maze.csv").open() as handle:
+            return {row["variant"]: row for row in csv.DictReader(handle)}
+
+    trained, again = tmp_path / "trained", tmp_path / "again"
+    done = learner("--minutes", "2", "--steps", "400", "--seeds", "0", "--variants", "dipper-no-v", "goal-only",
+                   "--final-eval-episodes", "2", "--eval-every", "2", "--out", str(trained))
+    assert done.returncode == 0, done.stderr
+    done = learner("--collect", str(trained), "--rescore", "--final-eval-episodes", "6", "--out", str(again))
+    assert done.returncode == 0, done.stderr
+    before, after = rows(trained), rows(again)
+    assert set(after) == {"dipper-no-v", "goal-only"}
+    for variant, row in after.items():
+        assert row["final_eval_episodes"] == "6" and before[variant]["final_eval_episodes"] == "2"
+        assert row["env_steps"] == before[variant]["env_steps"] and float(row["env_steps"]) >= 400
+        assert row["goal_success_rate"] == "nan"  # not measured on these 6 seeds: not carried over from the 2
+        direct = subprocess.run([sys.executable, "-m", "app.cli", "eval", "--run-dir",
+                                 str(trained / f"maze__{variant}__0"), "--episodes", "6", "--seed", "77"],
+                                cwd=root, capture_output=True, text=True, timeout=300)
+        assert direct.returncode == 0, direct.stderr
+        assert float(row["eval_success_rate"]) == json.loads(direct.stdout.strip().splitlines()[-1])["success_rate"]
+    summary = (again / "maze_summary.md").read_text()
+    assert "last checkpoint on 6 held-out seeds" in summary
+    diff = float(after["dipper-no-v"]["eval_success_rate"]) - float(after["goal-only"]["eval_success_rate"])
+    assert f"- dipper-no-v − goal-only, paired on seeds 0: **{diff:+.3f}**" in summary
+
+    record = root / "benchmarks" / "records" / "maze-r37a"
+    refused = learner("--collect", str(record), "--rescore", "--out", str(tmp_path / "no"))
+    assert refused.returncode != 0 and "needs each cell's checkpoint" in refused.stderr
+    assert not (tmp_path / "no" / "maze.csv").exists()
+    alone = learner("--rescore", "--out", str(tmp_path / "alone"))
+    assert alone.returncode == 2 and "pass --collect" in alone.stderr
