@@ -33,7 +33,7 @@ import shutil
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +66,9 @@ VARIANTS: dict[str, list[str]] = {
     "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
                "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
 }
+
+DEFAULT_VARIANTS = ("dipper", "hier", "dipper-no-v", "before")
+"""What a plain run trains: the defaults, HIER, λ = 0 (eq. 15 without V_L^k) and the trainer before issue 9."""
 
 
 def variant_flags(variant: str) -> list[str]:
@@ -109,8 +112,10 @@ def labels_to_reach(curve: list[dict], target: float = LABEL_TARGET, window: int
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="maze")
-    parser.add_argument("--variants", nargs="+", default=["dipper", "hier", "dipper-no-v", "before"],
-                        help=f"names of {', '.join(VARIANTS)}, each optionally with @ and flags joined by commas")
+    parser.add_argument("--variants", nargs="+",
+                        help=f"names of {', '.join(VARIANTS)}, each optionally with @ and flags joined by commas "
+                             f"(default: {' '.join(DEFAULT_VARIANTS)}); with --collect, the collected variants in "
+                             "the table's order, the first the one the others are paired against (default: as found)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--minutes", type=float, default=45.0, help="wall-clock budget of each cell")
     parser.add_argument("--steps", type=int, default=10_000_000, help="env-step cap of each cell")
@@ -144,14 +149,19 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.collect:
         results = collect(args.collect, args.env)
+        found = list(dict.fromkeys(r["variant"] for r in results))
+        if unknown := [v for v in args.variants or [] if v not in found]:  # before a --rescore's minutes
+            raise SystemExit(f"--variants {' '.join(unknown)}: not among the collected cells' variants; those are "
+                             f"{', '.join(found)}")
+        args.variants = [*(args.variants or []), *(v for v in found if v not in (args.variants or []))]
         if args.rescore:
             results = rescore(results, args)
-        args.variants = list(dict.fromkeys(r["variant"] for r in results))
         report(results, args)
         if args.record:
             record(results, args)
         return
 
+    args.variants = args.variants or list(DEFAULT_VARIANTS)
     for variant in args.variants:
         variant_flags(variant)  # an unknown name stops here, before any cell runs
     cells = [(variant, seed) for seed in args.seeds for variant in args.variants]
@@ -233,6 +243,10 @@ def collect(folders: list[Path], env: str) -> list[dict]:
                 cell = {k: (v if k in ("env", "variant") else float(v or "nan")) for k, v in row.items()}
                 cell["seed"] = int(cell["seed"])
                 cell["run_dir"] = folder / cell_name(env, cell["variant"], cell["seed"])
+                if not (cell["run_dir"] / "metrics.csv").exists():
+                    raise SystemExit(f"{cell['run_dir']}/metrics.csv does not exist: --collect reads the --out folders "
+                                     "the cells trained in or --record folders; an earlier --collect's --out holds only "
+                                     "its tables (pass its --record folder, or the folders it collected)")
                 cell["curve"] = read_curve(cell["run_dir"])
                 results.append(cell)
     return results
@@ -249,15 +263,19 @@ def rescore(results: list[dict], args: argparse.Namespace) -> list[dict]:
                          "the cells trained in")
     print(f"rescoring {len(results)} cells on {args.final_eval_episodes} held-out seeds, {args.jobs} at once", flush=True)
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        scores = list(pool.map(lambda r: score_cell(r["run_dir"], args, r["wall_time_min"] * 60, r["peak_rss_gb"]),
-                               results))
+        futures = {pool.submit(score_cell, r["run_dir"], args, r["wall_time_min"] * 60, r["peak_rss_gb"]): i
+                   for i, r in enumerate(results)}
+        scores = [None] * len(results)
+        for done, future in enumerate(as_completed(futures), 1):  # minutes each: say so as they come
+            scores[futures[future]] = score = future.result()
+            print(f"[{done}/{len(results)}] {results[futures[future]]['run_dir'].name}: "
+                  f"{'failed' if score is None else score['eval_success_rate']}", flush=True)
     rescored = []
     for result, score in zip(results, scores):
         if score is None:
             raise SystemExit(f"{result['run_dir']}: `dipper eval` failed (its error is above); nothing was written")
         score.pop("curve")  # the training curve, as collected
         rescored.append({**result, "goal_success_rate": float("nan"), **score})
-        print(json.dumps(table_row(rescored[-1])), flush=True)
     return rescored
 
 

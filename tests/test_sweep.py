@@ -311,8 +311,8 @@ def test_learner_rescore_measures_the_same_checkpoints_again_on_more_held_out_se
     """benchmarks/learner.py --collect --rescore: two cells trained (real `dipper train`, 400 maze env
     steps each) and scored on 2 held-out seeds are scored again on 6 from their checkpoints, each the
     same as `dipper eval` on those seeds gives; the rows say how many seeds; the paired line is the
-    difference of the two cells' scores; a record (no checkpoint) or --rescore alone is refused with
-    nothing written."""
+    difference of the two cells' scores, against the first of --variants when given; a record (no
+    checkpoint), --rescore alone or a variant nothing collected has is refused with nothing written."""
     import subprocess
     import sys
 
@@ -330,7 +330,8 @@ def test_learner_rescore_measures_the_same_checkpoints_again_on_more_held_out_se
     done = learner("--minutes", "2", "--steps", "400", "--seeds", "0", "--variants", "dipper-no-v", "goal-only",
                    "--final-eval-episodes", "2", "--eval-every", "2", "--out", str(trained))
     assert done.returncode == 0, done.stderr
-    done = learner("--collect", str(trained), "--rescore", "--final-eval-episodes", "6", "--out", str(again))
+    done = learner("--collect", str(trained), "--rescore", "--final-eval-episodes", "6", "--variants", "dipper-no-v",
+                   "--out", str(again))
     assert done.returncode == 0, done.stderr
     before, after = rows(trained), rows(again)
     assert set(after) == {"dipper-no-v", "goal-only"}
@@ -347,6 +348,14 @@ def test_learner_rescore_measures_the_same_checkpoints_again_on_more_held_out_se
     assert "last checkpoint on 6 held-out seeds" in summary
     diff = float(after["dipper-no-v"]["eval_success_rate"]) - float(after["goal-only"]["eval_success_rate"])
     assert f"- dipper-no-v − goal-only, paired on seeds 0: **{diff:+.3f}**" in summary
+    done = learner("--collect", str(trained), "--variants", "goal-only", "--out", str(tmp_path / "order"))
+    assert done.returncode == 0, done.stderr  # the first of --variants is the one the others are paired against
+    reverse = float(before["goal-only"]["eval_success_rate"]) - float(before["dipper-no-v"]["eval_success_rate"])
+    assert f"- goal-only − dipper-no-v, paired on seeds 0: **{reverse:+.3f}**" in (tmp_path / "order" / "maze_summary.md").read_text()
+    refused = learner("--collect", str(trained), "--variants", "hier", "--out", str(tmp_path / "typo"))
+    assert refused.returncode != 0 and "not among the collected cells' variants" in refused.stderr
+    refused = learner("--collect", str(again), "--out", str(tmp_path / "tables"))  # a --collect's --out: no run folders
+    assert refused.returncode != 0 and "metrics.csv does not exist" in refused.stderr
 
     record = root / "benchmarks" / "records" / "maze-r37a"
     refused = learner("--collect", str(record), "--rescore", "--out", str(tmp_path / "no"))
