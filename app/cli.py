@@ -26,9 +26,10 @@ SERVER_LIMITS = {
 def train(config: Annotated[TrainConfig, tyro.conf.arg(name="")] = TrainConfig()) -> None:
     """Train the hierarchy on a task with a scripted teacher; resumes from --run-dir's checkpoint.
 
-    The defaults depend on --env and --algo (``trainer.config.task_defaults``): on the maze a label
-    learner gets the plan π_U and branch pairs, on pick_and_place half the training resets start with
-    the block held (--grasped-start 0.5); `dipper train --env ENV --algo ALGO --help` shows them."""
+    The defaults depend on --env and --algo (``trainer.config.task_defaults``): on the maze the algo is
+    dipper-reparam and a label learner gets the plan π_U and branch pairs, on pick_and_place half the
+    training resets start with the block held (--grasped-start 0.5); `dipper train --env ENV --algo ALGO
+    --help` shows them."""
     from trainer.train import train as run_training
 
     trainer = run_training(config)
@@ -517,7 +518,7 @@ def _with_task_defaults(command, args: list[str]):
 
     base = command.__defaults__[0]
     chosen, given = task_switches(args)
-    defaults = task_defaults(chosen.get("env", base.env), chosen.get("algo", base.algo), given, base)
+    defaults = task_defaults(chosen.get("env", base.env), chosen.get("algo"), given, base)
     copy = types.FunctionType(command.__code__, command.__globals__, command.__name__,
                               (defaults, *command.__defaults__[1:]), command.__closure__)
     copy.__doc__, copy.__annotations__, copy.__module__ = command.__doc__, command.__annotations__, command.__module__

@@ -20,8 +20,8 @@ With two variants or more, the summary also gives each one's paired difference f
 seeds both have (mean, bootstrap and t intervals, per seed), the comparison a side-by-side run makes.
 
 A variant is a name and the `dipper train` flags that make it (``VARIANTS``); ``before`` is the
-trainer's configuration before issue 9 (dipper-reparam, random pairs from different resets, no DPO
-reference, DPO steps on old labels without end).
+trainer's configuration before issue 9 (dipper-reparam with the MLP π_U, random pairs from different
+resets, no DPO reference, DPO steps on old labels without end).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ VARIANTS: dict[str, list[str]] = {
     "raps": ["--algo", "raps"],
     "dac": ["--algo", "dac"],
     "dipper-one": ["--twin-explore", "one"],
-    "before": ["--algo", "dipper-reparam", "--pairing", "random", "--dpo-reference", "none",
+    "before": ["--algo", "dipper-reparam", "--higher-arch", "mlp", "--pairing", "random", "--dpo-reference", "none",
                "--dpo-steps-per-label", "0", "--holdout-share", "0", "--dpo-kl", "0", "--higher-init-log-std", "0"],
 }
 

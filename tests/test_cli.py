@@ -312,8 +312,10 @@ BRANCH_KEYS = ("pairing", "branch_against", "branch_near", "branch_candidates", 
     ("maze", "dipper-feasible", {}, RECIPE),
     ("maze", "dipper-no-v", {}, RECIPE),
     ("maze", "hier", {}, PLAIN),  # HIER's π_U is SAC's: the plan π_U and branch pairs are DIPPER's
-    ("maze", "dipper-reparam", {}, PLAIN),  # the MLP π_U its earlier measurements ran with, unless asked:
-    ("maze", "dipper-reparam", {"higher_arch": "plan"}, RECIPE),
+    ("maze", "dipper-reparam", {}, RECIPE),  # the maze's default algo (before round 39: the MLP π_U)
+    ("maze", None, {}, {**RECIPE, "algo": "dipper-reparam"}),  # --algo not given: the task's
+    ("maze", "dipper-reparam", {"higher_arch": "mlp"}, PLAIN),
+    ("push", None, {}, {**PLAIN, "algo": "dipper-feasible"}),
     ("maze", "dpo-flat", {}, PLAIN),  # it proposes no subgoals
     ("push", "dipper-feasible", {}, {**PLAIN, "grasped_start": 0.0}),
     # pick-and-place: half the training resets start with the block held, for every algo (HER's setting)
@@ -352,7 +354,8 @@ def saved_config_of_a_small_run(env: str, run_dir, flags: list[str]) -> dict:
 
 
 @pytest.mark.parametrize(("flags", "expected"), [
-    ([], RECIPE),
+    ([], {**RECIPE, "algo": "dipper-reparam"}),
+    (["--algo", "dipper-feasible"], {**RECIPE, "algo": "dipper-feasible"}),
     (["--algo", "hier"], PLAIN),
     (["--pairing=same-start"], {**RECIPE, **{k: PLAIN[k] for k in BRANCH_KEYS}, "pairing": "same-start"}),
 ])
@@ -362,6 +365,8 @@ def test_dipper_train_on_the_maze_uses_the_task_defaults(flags, expected, tmp_pa
     shown = dipper("train", "--env", "maze", *flags, "--help")
     assert shown.returncode == 0
     assert f"(default: {expected['pairing']})" in shown.stdout  # --help shows the defaults that apply
+    if "algo" in expected:  # the algo's help is long: its default is read across the wrapped lines
+        assert f"(default: {expected['algo']})" in " ".join(shown.stdout.replace("│", " ").split())
 
 
 @pytest.mark.parametrize(("flags", "expected"), [([], 0.5), (["--algo", "hier"], 0.5), (["--grasped-start", "0"], 0.0)])

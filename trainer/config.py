@@ -56,7 +56,8 @@ class TrainConfig:
     env: str = "maze"
     """task: maze, push, pick_and_place or kitchen (trainer.tasks.TASKS)"""
     algo: str = "dipper-feasible"
-    """higher-level learner: dipper (eq. 15 as written, +λΔV), dipper-feasible (the sign eq. 9's
+    """higher-level learner (by default dipper-reparam on the maze, dipper-feasible on the other tasks:
+    ``TASK_ALGOS``): dipper (eq. 15 as written, +λΔV), dipper-feasible (the sign eq. 9's
     π_ref ∝ exp(m V_L) implies, −λΔV), dipper-reparam (eq. 15 + eq. 10's −λ E_{π_U} V_L^k: a
     reparameterised draw, exact over the plan's cells), dipper-no-v (λ = 0), dipper-random
     (dipper-feasible with eq. 9's π_ref ∝ exp(m V) built on a fixed random value function V_rand
@@ -382,7 +383,7 @@ class TrainConfig:
 
 
 MAZE_PLAN = {"higher_arch": "plan", "higher_plan_reach": 3, "higher_init_log_std": -3.0, "higher_updates": 8}
-"""The maze's π_U by default (label learners but dipper-reparam, which asks with --higher-arch plan): a
+"""The maze's π_U by default (every label learner that proposes subgoals): a
 categorical over the free cells within 3 maze steps of the gripper or the goal (``trainer.higher.MazePlanner``),
 its mode the goal at the start, 8 DPO steps an episode while labels last. Measured (benchmarks/LEARNER.md, ninth round): 0.78 success over 3 seeds in
 45 minutes against HIER's 0.33."""
@@ -411,10 +412,21 @@ KITCHEN_NARROW = {"higher_init_log_std": -3.0}
 """The kitchen's π_U start for label learners: log σ −3 about the goal, so the first subgoals are near
 g* and the primitive's training episodes look like the evaluation's (−1 asks for points all over the
 4-D box, most of which the arm cannot reach from where it is)."""
-PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ("dipper-reparam", *ACTION_LEARNERS))
-"""The algos the maze's plan π_U serves by default (dpo-flat proposes no subgoals; dipper-reparam keeps
-the MLP π_U its measurements before the plan were made with, and gets the plan and its recipe with an
-explicit ``--higher-arch plan``, its feasibility term then exact over the cells)."""
+PLAN_LEARNERS = tuple(algo for algo in LABEL_LEARNERS if algo not in ACTION_LEARNERS)
+"""The algos the maze's plan π_U serves by default (dpo-flat proposes no subgoals). dipper-reparam's
+feasibility term is then eq. 10's exact sum over the cells; before the thirty-ninth round it kept the MLP
+π_U by default (its measurements before the plan; ``--higher-arch mlp`` gives it back)."""
+TASK_ALGOS = {"maze": "dipper-reparam"}
+"""The algo `dipper train --env ENV` trains when --algo is not given, where it is not ``TrainConfig.algo``'s
+dipper-feasible. Measured (benchmarks/LEARNER.md, rounds 35–39): on the maze, with the plan π_U at the bound
+of 3, eq. 10's term −λ E_{π_U} V_L^k scores 0.806 on 500 held-out mazes against λ = 0's (dipper-no-v)
+0.759 over 8 paired seeds, +0.047 (t interval [+0.010, +0.085]), ahead on 8 of 8; 0.824 against 0.781 over
+12 paired seeds on 100 mazes. dipper-feasible with the same recipe: 0.810 over 3 seeds."""
+
+
+def default_algo(env: str) -> str:
+    """The algo `dipper train --env ENV` trains unless --algo says otherwise (``TASK_ALGOS``)."""
+    return TASK_ALGOS.get(env, TrainConfig.algo)
 
 
 TASK_SWITCHES = ("higher_arch", "pairing", "segment_length")
@@ -439,9 +451,10 @@ def task_switches(args: list[str]) -> tuple[dict[str, str], dict[str, object]]:
     return {k: getattr(known, k) for k in ("env", "algo") if getattr(known, k) is not None}, given
 
 
-def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
+def task_defaults(env: str, algo: str | None = None, given: dict[str, object] | None = None,
                   base: TrainConfig | None = None) -> TrainConfig:
-    """The defaults of `dipper train --env ENV --algo ALGO` (``base``'s other fields): on the maze, a
+    """The defaults of `dipper train --env ENV --algo ALGO` (``base``'s other fields; no ``algo``: the
+    task's, ``default_algo``): on the maze, a
     label learner gets ``MAZE_PLAN`` and ``MAZE_BRANCH``; on pick_and_place every algo gets
     ``PNP_GRASPED``; on the kitchen every algo gets ``KITCHEN_RECIPE`` and a subgoal-proposing label
     learner ``KITCHEN_NARROW`` too; every other task and algo, the dataclass's.
@@ -452,6 +465,7 @@ def task_defaults(env: str, algo: str, given: dict[str, object] | None = None,
     contradicts an explicit flag.
     """
     given = given or {}
+    algo = algo or default_algo(env)
     config = dataclasses.replace(base or TrainConfig(), env=env, algo=algo)
     if env == "pick_and_place":
         return dataclasses.replace(config, **PNP_GRASPED)
