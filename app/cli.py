@@ -456,7 +456,7 @@ def demo(env: str, out: str | None = None, seed: int = 0) -> None:
 def sweep(
     extra: Annotated[tuple[str, ...], tyro.conf.Positional] = (),
     envs: str = "maze",
-    algos: str = "dipper-feasible",
+    algos: str = "default",
     seeds: str = "0,1,2",
     steps: int = 50_000,
     out: str = "runs/sweep",
@@ -476,7 +476,8 @@ def sweep(
     Args:
         extra: more `dipper train` flags for every cell, after -- (e.g. -- --lower.hidden 256).
         envs: tasks joined by commas (maze, push, pick_and_place, kitchen).
-        algos: learners joined by commas (as `dipper train --algo`).
+        algos: learners joined by commas (as `dipper train --algo`); default: each task's own (what
+            `dipper train --env ENV` trains without --algo: on the maze dipper-reparam, elsewhere dipper-feasible).
         seeds: integer seeds joined by commas.
         steps: env steps per cell.
         out: the sweep's folder: a run folder per cell, results.csv, and `dipper plot`'s figures.

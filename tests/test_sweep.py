@@ -283,6 +283,35 @@ def test_cells_get_their_tasks_defaults_and_print_the_command_that_trains_them(t
     assert arch_pairing(cells(["--higher-arch=mlp", "--alpha", "0.5"])["maze", "dipper"]) == ("mlp", "same-start", "uniform")
 
 
+def test_default_algo_is_each_tasks_own_learner_with_its_defaults(tmp_path):
+    """`--algos default` (a sweep's default) trains what `dipper train --env ENV` trains without --algo on
+    each task (the maze's dipper-reparam with the plan π_U, push's dipper-feasible), a learner named
+    twice for a task once, and the cells' configs are the ones `dipper train` fills in for them."""
+    from trainer.config import default_algo, task_defaults
+    from trainer.sweep import SweepRequest, plan
+
+    def cells(algos):
+        request = SweepRequest(envs=["maze", "push"], algos=algos, seeds=[0, 1], steps=1000, minutes=0.0, grid=[],
+                               extra=[], out=tmp_path / "s", cpus_per_run=1, eval_episodes=3, eval_seed=77)
+        return plan(request)
+
+    planned = cells(["default", "hier"])
+    assert [cell.name for cell, _ in planned] == [
+        "maze__dipper-reparam__0", "maze__dipper-reparam__1", "maze__hier__0", "maze__hier__1",
+        "push__dipper-feasible__0", "push__dipper-feasible__1", "push__hier__0", "push__hier__1"]
+    assert (default_algo("maze"), default_algo("push")) == ("dipper-reparam", "dipper-feasible")
+    for cell, config in planned:
+        expected = task_defaults(cell.env)
+        if cell.algo == default_algo(cell.env):
+            assert (config.algo, config.higher_arch, config.pairing) == (expected.algo, expected.higher_arch,
+                                                                         expected.pairing)
+    maze = {cell.algo: config for cell, config in planned if cell.env == "maze"}
+    assert maze["dipper-reparam"].higher_arch == "plan" and maze["hier"].higher_arch == "mlp"
+    twice = [cell.name for cell, _ in cells(["dipper-reparam", "default"])]
+    assert twice == ["maze__dipper-reparam__0", "maze__dipper-reparam__1", "push__dipper-reparam__0",
+                     "push__dipper-reparam__1", "push__dipper-feasible__0", "push__dipper-feasible__1"]
+
+
 def test_learner_collect_merges_records_and_says_which_labels_nothing_learnt_from(tmp_path):
     """benchmarks/learner.py --collect on three committed records (DIPPER, HAC + RAPS, DAC + HIER):
     one table with each cell's score as recorded, and the label counts of the algos that train nothing on

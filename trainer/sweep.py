@@ -42,6 +42,8 @@ RESULT_COLUMNS = ("env", "algo", "seed", "grid", "overrides", "run_dir", "env_st
 SWEEP_FLAGS = {"env": "--envs", "algo": "--algos", "seed": "--seeds", "steps": "--steps", "minutes": "--minutes",
                "run_dir": "--out"}
 """TrainConfig fields the sweep sets itself: neither a --grid key nor a flag after --."""
+DEFAULT_ALGO = "default"
+"""The --algos name of each task's default learner (`trainer.config.TASK_ALGOS`)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +231,14 @@ def cell_config(cell: Cell, request: SweepRequest) -> TrainConfig:
     return config
 
 
+def task_algos(env: str, algos: list[str]) -> list[str]:
+    """``algos`` on ``env``: ``DEFAULT_ALGO`` becomes the task's own learner (``default_algo``: what
+    `dipper train --env ENV` trains without --algo), each learner once, in the order given."""
+    from trainer.config import default_algo
+
+    return list(dict.fromkeys(default_algo(env) if algo == DEFAULT_ALGO else algo for algo in algos))
+
+
 def plan(request: SweepRequest) -> list[tuple[Cell, TrainConfig]]:
     """Every cell and its config, or ``ConfigError`` naming the fix (nothing is written either way)."""
     for env in request.envs:
@@ -237,8 +247,9 @@ def plan(request: SweepRequest) -> list[tuple[Cell, TrainConfig]]:
     from trainer.config import ALGOS
 
     for algo in request.algos:
-        if algo not in ALGOS:
-            raise ConfigError(f"unknown algo {algo!r} in --algos; use names from: {', '.join(ALGOS)}")
+        if algo not in ALGOS and algo != DEFAULT_ALGO:
+            raise ConfigError(f"unknown algo {algo!r} in --algos; use {DEFAULT_ALGO} (each task's own) or "
+                              f"names from: {', '.join(ALGOS)}")
     if request.steps <= 0:
         raise ConfigError(f"--steps must be > 0; got {request.steps}")
     if request.minutes < 0:
@@ -256,14 +267,15 @@ def plan(request: SweepRequest) -> list[tuple[Cell, TrainConfig]]:
     cells = []
     points = itertools.product(*[[(name, value) for value in values] for name, values in request.grid])
     for point in points:
-        for env, algo, seed in itertools.product(request.envs, request.algos, request.seeds):
-            cell = Cell(env, algo, seed, tuple(point), tuple(request.extra))
-            config = cell_config(cell, request)
-            try:
-                config.validate()
-            except ConfigError as exc:
-                raise ConfigError(f"cell {cell.name} ({' '.join(cell.overrides) or 'no overrides'}): {exc}") from None
-            cells.append((cell, config))
+        for env in request.envs:
+            for algo, seed in itertools.product(task_algos(env, request.algos), request.seeds):
+                cell = Cell(env, algo, seed, tuple(point), tuple(request.extra))
+                config = cell_config(cell, request)
+                try:
+                    config.validate()
+                except ConfigError as exc:
+                    raise ConfigError(f"cell {cell.name} ({' '.join(cell.overrides) or 'no overrides'}): {exc}") from None
+                cells.append((cell, config))
     return cells
 
 
