@@ -6,8 +6,8 @@ VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STEPS ?= 20000
-RUN_DIR ?= runs/maze__dipper-feasible__0
-SERVE_DIR ?= runs/web__maze__dipper-feasible__0
+RUN_DIR ?= runs/maze__dipper-reparam__0
+SERVE_DIR ?= runs/web__maze__dipper-reparam__0
 
 .PHONY: run train test bench clean-venv
 

@@ -2,7 +2,7 @@
 
 | variable | default | meaning |
 | --- | --- | --- |
-| ``DIPPER_RUN_DIR`` | ``runs/web__maze__dipper-feasible__0`` | the run folder served (its store, ``status.json``, ``clips/``) |
+| ``DIPPER_RUN_DIR`` | ``runs/web__maze__dipper-reparam__0`` | the run folder served (its store, ``status.json``, ``clips/``) |
 | ``DIPPER_DATABASE_URL`` | SQLite ``run_dir/dipper.db`` | any SQLAlchemy URL of the store |
 | ``DIPPER_ADMIN_TOKEN`` | generated at start | bearer token of ``GET /api/labels/export`` |
 | ``DIPPER_LEASE_SECONDS`` | 60 | how long a pair handed to an annotator is kept from the others |
@@ -29,7 +29,7 @@ from pathlib import Path
 
 from db.store import DATABASE_FILE
 
-DEFAULT_RUN_DIR = "runs/web__maze__dipper-feasible__0"  # the Makefile's SERVE_DIR (`make run`)
+DEFAULT_RUN_DIR = "runs/web__maze__dipper-reparam__0"  # the Makefile's SERVE_DIR (`make run`)
 DEFAULT_LEASE_SECONDS = 60.0
 DEFAULT_UNDO_SECONDS = 600.0
 DEFAULT_MAX_BODY_BYTES = 16 * 1024
