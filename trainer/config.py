@@ -421,7 +421,8 @@ TASK_ALGOS = {"maze": "dipper-reparam"}
 dipper-feasible. Measured (benchmarks/LEARNER.md, rounds 35–39): on the maze, with the plan π_U at the bound
 of 3, eq. 10's term −λ E_{π_U} V_L^k scores 0.806 on 500 held-out mazes against λ = 0's (dipper-no-v)
 0.759 over 8 paired seeds, +0.047 (t interval [+0.010, +0.085]), ahead on 8 of 8; 0.824 against 0.781 over
-12 paired seeds on 100 mazes. dipper-feasible with the same recipe: 0.810 over 3 seeds."""
+12 paired seeds on 100 mazes. dipper-feasible with the same recipe: 0.810 over 3 seeds. Not on pick_and_place:
+there the term drew π_U to subgoals that leave the block where it is (round 41, seed 3: 0.03 against λ = 0's 0.93)."""
 
 
 def default_algo(env: str) -> str:
